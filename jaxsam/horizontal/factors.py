@@ -1,0 +1,328 @@
+"""Factor groups: all factors of one kind, batched, as one pytree.
+
+A factor's *error* is written for one factor and vmapped over its group; the whitened
+residual is ``weight * W e`` with ``W`` the upper-triangular square-root information
+(``W^T W = Sigma^-1``). The stacked whitened residuals of all groups make ``r(theta)`` of
+paper eq. 1-3, with unit covariance.
+
+Kinds (the error functions are module-level, so a group's kind is static and hashable):
+
+==================  =========================  ====  ==========================================
+kind                variables (slots)          dim   error ``e`` (zero at a perfect fit)
+==================  =========================  ====  ==========================================
+``between``         pose i, pose j             3     g2o EDGE_SE2 ``t2v(z^-1 (x_i^-1 x_j))``;
+                                                     motion factors (eq. 4-7) are of this kind
+``prior``           pose                       3     g2o EDGE_PRIOR_SE2 ``t2v(z^-1 x)``
+``point``           pose, point                2     eq. 13 ``h(x, l) - z`` (EDGE_SE2_XY)
+``anchored_point``  pose, anchor, point        2     eq. 13 through the pose's anchor, point in
+                                                     the common frame
+``rendezvous``      pose a, anchor a,          2     eq. 13 with vehicle b's centre as feature
+                    pose b, anchor b
+``point_prior``     point                      2     ``l - z``
+==================  =========================  ====  ==========================================
+
+Anchors are pose variables like any other (usually the last ones of the problem).
+``weight`` (0 or 1 per factor) masks factors without changing the structure, so problems of
+one structure with different active sets (data up to time k) share one compile.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import between, compose, wrap_angle
+from . import observation as obs
+from .motion import motion_edge
+from .noise import sqrt_information_from_covariance, sqrt_information_from_information
+
+__all__ = [
+    "FactorGroup", "between_factors", "prior_factors", "motion_factors", "point_factors",
+    "range_bearing_factors", "anchored_range_bearing_factors", "rendezvous_factors",
+    "point_prior_factors", "POSE", "POINT",
+]
+
+POSE = "pose"
+POINT = "point"
+
+
+# --- error functions: one factor each -------------------------------------------------
+
+def _se2_error(z, x):
+    """``t2v(z^-1 x)`` with the angle wrapped."""
+    return between(z, x)
+
+
+def between_error(xi, xj, z):
+    return _se2_error(z, between(xi, xj))
+
+
+def prior_error(x, z):
+    return _se2_error(z, x)
+
+
+def point_error(x, l, z):
+    return obs.observe_point(x, l) - z
+
+
+def anchored_point_error(x, a, l, z):
+    return obs.observe_anchored_point(x, a, l) - z
+
+
+def rendezvous_error(xa, aa, xb, ab, z):
+    return obs.observe_rendezvous(xa, aa, xb, ab) - z
+
+
+def point_prior_error(l, z):
+    return l - z
+
+
+KINDS: dict[str, tuple[Callable, tuple[str, ...], int]] = {
+    "between": (between_error, (POSE, POSE), 3),
+    "prior": (prior_error, (POSE,), 3),
+    "point": (point_error, (POSE, POINT), 2),
+    "anchored_point": (anchored_point_error, (POSE, POSE, POINT), 2),
+    "rendezvous": (rendezvous_error, (POSE, POSE, POSE, POSE), 2),
+    "point_prior": (point_prior_error, (POINT,), 2),
+}
+
+
+class FactorGroup(eqx.Module):
+    """All factors of one kind.
+
+    Attributes:
+        kind: one of ``KINDS`` (static).
+        indices: one int array ``(k,)`` per slot, indices into the poses or points.
+        measurement: ``(k, m)`` measurements ``z``.
+        sqrt_info: ``(k, d, d)`` upper-triangular square-root information ``W``.
+        weight: ``(k,)`` factor weights (1 active, 0 masked).
+    """
+
+    kind: str = eqx.field(static=True)
+    indices: tuple
+    measurement: jax.Array
+    sqrt_info: jax.Array
+    weight: jax.Array
+
+    @property
+    def slots(self) -> tuple[str, ...]:
+        return KINDS[self.kind][1]
+
+    @property
+    def dim(self) -> int:
+        return KINDS[self.kind][2]
+
+    @property
+    def size(self) -> int:
+        return self.measurement.shape[-2]
+
+    def errors(self, poses, points):
+        """Unwhitened errors ``(k, d)`` at the given variables."""
+        fn = KINDS[self.kind][0]
+        args = [(poses if s == POSE else points)[idx] for s, idx in zip(self.slots, self.indices)]
+        return jax.vmap(fn)(*args, self.measurement)
+
+    def whitened(self, poses, points):
+        """Whitened residuals ``(k, d)``: ``weight * W e``."""
+        e = self.errors(poses, points)
+        return self.weight[:, None] * jnp.einsum("kij,kj->ki", self.sqrt_info, e)
+
+    def linearize(self, poses, points):
+        """Whitened residuals ``(k, d)`` and Jacobian blocks, one ``(k, d, dim(slot))`` per slot."""
+        fn = KINDS[self.kind][0]
+        args = [(poses if s == POSE else points)[idx] for s, idx in zip(self.slots, self.indices)]
+        nslot = len(args)
+
+        def one(*a):
+            e = fn(*a)
+            jacs = jax.jacfwd(fn, argnums=tuple(range(nslot)))(*a)
+            return e, jacs
+
+        e, jacs = jax.vmap(one)(*args, self.measurement)
+        w = self.weight[:, None, None] * self.sqrt_info
+        r = jnp.einsum("kij,kj->ki", w, e)
+        J = tuple(jnp.einsum("kij,kjl->kil", w, Jb) for Jb in jacs)
+        return r, J
+
+
+# --- constructors (validate concrete inputs; trace-safe for tuning) -------------------
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _as_index(name, idx, k=None):
+    if not _is_concrete(idx):
+        return jnp.asarray(idx)
+    a = np.asarray(idx)
+    if a.ndim != 1:
+        raise ValueError(f"{name}: expected a 1-D index array, got shape {a.shape}")
+    if a.size and not np.issubdtype(a.dtype, np.integer):
+        if not np.all(np.equal(np.mod(a, 1), 0)):
+            raise ValueError(f"{name}: indices must be integers, got {a.dtype}")
+    if k is not None and a.shape[0] != k:
+        raise ValueError(f"{name}: expected {k} indices, got {a.shape[0]}")
+    if a.size and a.min() < 0:
+        raise ValueError(f"{name}: negative index {int(a.min())}")
+    return jnp.asarray(a.astype(np.int32))
+
+
+def _check_array(name, x, shape_tail):
+    x = jnp.asarray(x, dtype=jnp.float64) if _is_concrete(x) else x
+    if x.ndim != len(shape_tail) + 1 or tuple(x.shape[1:]) != tuple(shape_tail):
+        raise ValueError(f"{name}: expected shape (k, {', '.join(map(str, shape_tail))}), "
+                         f"got {tuple(x.shape)}")
+    if _is_concrete(x) and not bool(jnp.all(jnp.isfinite(x))):
+        bad = int(np.argwhere(~np.isfinite(np.asarray(x)).reshape(x.shape[0], -1).all(1))[0, 0])
+        raise ValueError(f"{name}: non-finite value (NaN or inf) in row {bad}")
+    return x
+
+
+def _check_positive(name, s):
+    if _is_concrete(s):
+        a = np.asarray(s)
+        if not np.all(np.isfinite(a)) or np.any(a <= 0):
+            raise ValueError(f"{name}: standard deviations must be finite and > 0, got {a}")
+    return s
+
+
+def _sqrt_info(name, k, d, sqrt_info=None, information=None, covariance=None):
+    given = [v is not None for v in (sqrt_info, information, covariance)]
+    if sum(given) > 1:
+        raise ValueError(f"{name}: give only one of sqrt_info, information, covariance")
+    if not any(given):
+        return jnp.broadcast_to(jnp.eye(d), (k, d, d))
+    m = sqrt_info if sqrt_info is not None else (information if information is not None else covariance)
+    m = jnp.asarray(m, dtype=jnp.float64) if _is_concrete(m) else m
+    if m.shape == (d, d):
+        m = jnp.broadcast_to(m, (k, d, d))
+    if tuple(m.shape) != (k, d, d):
+        raise ValueError(f"{name}: expected ({k}, {d}, {d}) or ({d}, {d}) matrices, got {tuple(m.shape)}")
+    if sqrt_info is not None:
+        return m
+    if _is_concrete(m):
+        mm = np.asarray(m)
+        if not np.all(np.isfinite(mm)):
+            raise ValueError(f"{name}: non-finite entries in the {'information' if information is not None else 'covariance'}")
+        sym = 0.5 * (mm + np.swapaxes(mm, -1, -2))
+        ev = np.linalg.eigvalsh(sym)
+        if np.any(ev <= 0):
+            bad = int(np.argwhere(ev.min(-1) <= 0)[0, 0])
+            what = "information" if information is not None else "covariance"
+            raise ValueError(f"{name}: {what} matrix {bad} is not positive definite "
+                             f"(smallest eigenvalue {ev[bad].min():.3g})")
+    if information is not None:
+        return sqrt_information_from_information(m)
+    return sqrt_information_from_covariance(m)
+
+
+def _group(kind, name, indices, z, W, weight=None):
+    k = z.shape[0]
+    w = jnp.ones((k,)) if weight is None else jnp.asarray(weight, dtype=jnp.float64)
+    if w.shape != (k,):
+        raise ValueError(f"{name}: weight must have shape ({k},), got {w.shape}")
+    return FactorGroup(kind=kind, indices=tuple(indices), measurement=z, sqrt_info=W, weight=w)
+
+
+def between_factors(i, j, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+    """Relative-pose factors (g2o EDGE_SE2): ``z`` ``(k, 3)`` is pose ``j`` in the frame of ``i``."""
+    z = _check_array("between_factors z", z, (3,))
+    k = z.shape[0]
+    idx = (_as_index("between_factors i", i, k), _as_index("between_factors j", j, k))
+    W = _sqrt_info("between_factors", k, 3, sqrt_info, information, covariance)
+    return _group("between", "between_factors", idx, z, W, weight)
+
+
+def prior_factors(i, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+    """Pose priors (g2o EDGE_PRIOR_SE2) ``z`` ``(k, 3)``."""
+    z = _check_array("prior_factors z", z, (3,))
+    k = z.shape[0]
+    W = _sqrt_info("prior_factors", k, 3, sqrt_info, information, covariance)
+    return _group("prior", "prior_factors", (_as_index("prior_factors i", i, k),), z, W, weight)
+
+
+def motion_factors(i, j, controls, dt, sigmas, *, weight=None):
+    """Constant-turn motion factors (eq. 4-7) from pose ``i`` to pose ``j``.
+
+    Args:
+        controls: ``(k, 3)`` measured ``[v, vlat, omega]`` (m/s, m/s, rad/s); ``vlat`` is
+            normally 0.
+        dt: scalar or ``(k,)`` durations (s).
+        sigmas: ``(3,)`` or ``(k, 3)`` ``[sigma_v, sigma_vlat, sigma_omega]`` (m/s, m/s, rad/s).
+    """
+    controls = _check_array("motion_factors controls", controls, (3,))
+    k = controls.shape[0]
+    sig = _check_positive("motion_factors sigmas", sigmas)
+    sig = jnp.broadcast_to(jnp.asarray(sig, dtype=jnp.float64), (k, 3))
+    dtv = jnp.broadcast_to(jnp.asarray(dt, dtype=jnp.float64), (k,))
+    _check_positive("motion_factors dt", dt)
+    z, W = jax.vmap(motion_edge)(controls, dtv, sig)
+    idx = (_as_index("motion_factors i", i, k), _as_index("motion_factors j", j, k))
+    return _group("between", "motion_factors", idx, z, W, weight)
+
+
+def point_factors(pose, point, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+    """Cartesian observations (eq. 13, g2o EDGE_SE2_XY): ``z`` ``(k, 2)`` in the body frame."""
+    z = _check_array("point_factors z", z, (2,))
+    k = z.shape[0]
+    W = _sqrt_info("point_factors", k, 2, sqrt_info, information, covariance)
+    idx = (_as_index("point_factors pose", pose, k), _as_index("point_factors point", point, k))
+    return _group("point", "point_factors", idx, z, W, weight)
+
+
+def _range_bearing_zw(name, ranges, bearings, sigma_r, sigma_beta):
+    r = _check_array(f"{name} ranges", jnp.asarray(ranges)[:, None], (1,))[:, 0]
+    b = _check_array(f"{name} bearings", jnp.asarray(bearings)[:, None], (1,))[:, 0]
+    if r.shape != b.shape:
+        raise ValueError(f"{name}: ranges {r.shape} and bearings {b.shape} differ in length")
+    if _is_concrete(r) and bool(jnp.any(r < 0)):
+        raise ValueError(f"{name}: negative range")
+    _check_positive(f"{name} sigma_r", sigma_r)
+    _check_positive(f"{name} sigma_beta", sigma_beta)
+    z = obs.cartesian_observation(r, b)
+    W = sqrt_information_from_covariance(obs.observation_covariance(r, b, sigma_r, sigma_beta))
+    return z, W
+
+
+def range_bearing_factors(pose, point, ranges, bearings, sigma_r, sigma_beta, *, weight=None):
+    """Range-bearing measurements turned Cartesian (eq. 9, 11), same-frame pose and point."""
+    z, W = _range_bearing_zw("range_bearing_factors", ranges, bearings, sigma_r, sigma_beta)
+    k = z.shape[0]
+    idx = (_as_index("range_bearing_factors pose", pose, k),
+           _as_index("range_bearing_factors point", point, k))
+    return _group("point", "range_bearing_factors", idx, z, W, weight)
+
+
+def anchored_range_bearing_factors(pose, anchor, point, ranges, bearings, sigma_r, sigma_beta,
+                                   *, weight=None):
+    """Range-bearing to a common-frame point from a pose in a vehicle frame with ``anchor``."""
+    z, W = _range_bearing_zw("anchored_range_bearing_factors", ranges, bearings, sigma_r, sigma_beta)
+    k = z.shape[0]
+    n = "anchored_range_bearing_factors"
+    idx = (_as_index(f"{n} pose", pose, k), _as_index(f"{n} anchor", anchor, k),
+           _as_index(f"{n} point", point, k))
+    return _group("anchored_point", n, idx, z, W, weight)
+
+
+def rendezvous_factors(pose_a, anchor_a, pose_b, anchor_b, ranges, bearings, sigma_r, sigma_beta,
+                       *, weight=None):
+    """Rendezvous: vehicle a at ``pose_a`` measures range/bearing to vehicle b's centre."""
+    z, W = _range_bearing_zw("rendezvous_factors", ranges, bearings, sigma_r, sigma_beta)
+    k = z.shape[0]
+    n = "rendezvous_factors"
+    idx = tuple(_as_index(f"{n} {nm}", v, k) for nm, v in
+                (("pose_a", pose_a), ("anchor_a", anchor_a), ("pose_b", pose_b), ("anchor_b", anchor_b)))
+    return _group("rendezvous", n, idx, z, W, weight)
+
+
+def point_prior_factors(point, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+    """Priors on points ``z`` ``(k, 2)``."""
+    z = _check_array("point_prior_factors z", z, (2,))
+    k = z.shape[0]
+    W = _sqrt_info("point_prior_factors", k, 2, sqrt_info, information, covariance)
+    return _group("point_prior", "point_prior_factors", (_as_index("point_prior_factors point", point, k),),
+                  z, W, weight)

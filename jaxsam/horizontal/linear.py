@@ -7,6 +7,8 @@ know how the normal equations are stored:
   per-factor whitened Jacobian blocks ``lin`` (paper eq. 2-3), fixed variables removed.
 - ``solve(problem, system, damping) -> delta``: ``(H + damping * D) delta = -g``, with ``D``
   the clipped diagonal of ``H`` (Marquardt's scaling); ``damping = 0`` is Gauss-Newton.
+- ``solve_rhs(problem, system, rhs) -> H^-1 rhs`` (undamped; fixed variables give 0): for
+  implicit differentiation at the optimum.
 - ``covariance_columns(problem, system, cols) -> H^-1[:, cols]``: for marginals.
 
 :class:`DenseCholesky` assembles the dense ``n x n`` matrix with segment sums of the blocks
@@ -83,6 +85,11 @@ class DenseCholesky(eqx.Module):
         A = system.H + damping * jnp.diag(D)
         c = jax.scipy.linalg.cho_factor(A, lower=True)
         return -jax.scipy.linalg.cho_solve(c, system.g) * problem.free_mask()
+
+    def solve_rhs(self, problem, system: DenseSystem, rhs):
+        free = problem.free_mask()
+        c = jax.scipy.linalg.cho_factor(system.H, lower=True)
+        return jax.scipy.linalg.cho_solve(c, rhs * free) * free
 
     def covariance_columns(self, problem, system: DenseSystem, cols):
         n = problem.num_variables

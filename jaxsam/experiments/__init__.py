@@ -1,1 +1,1 @@
-"""(work in progress)"""
+"""Experiments behind the ``jaxsam`` subcommands (each: ``add_arguments``, ``run``)."""

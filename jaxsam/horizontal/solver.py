@@ -191,13 +191,11 @@ def _marginals(problem, values, pose_ids, point_ids, ls):
     lc = variable_columns(problem, POINT, point_ids)
     cols = jnp.concatenate([pc.reshape(-1), lc.reshape(-1)])
     C = ls.covariance_columns(problem, system, cols)  # (n, len(cols))
-    npc = pc.size
-    Cp = C[pc.reshape(-1)][:, :npc] if npc else jnp.zeros((0, 0))
-    pose_covs = jnp.stack([Cp[3 * i:3 * i + 3, 3 * i:3 * i + 3] for i in range(pose_ids.shape[0])]) \
-        if pose_ids.shape[0] else jnp.zeros((0, 3, 3))
-    Cl = C[lc.reshape(-1)][:, npc:] if lc.size else jnp.zeros((0, 0))
-    point_covs = jnp.stack([Cl[2 * i:2 * i + 2, 2 * i:2 * i + 2] for i in range(point_ids.shape[0])]) \
-        if point_ids.shape[0] else jnp.zeros((0, 2, 2))
+    kp, kl = pose_ids.shape[0], point_ids.shape[0]
+    # block i of the selection: rows cols_i, columns (position of cols_i in `cols`)
+    pose_covs = C[pc[:, :, None], (3 * jnp.arange(kp))[:, None, None] + jnp.arange(3)[None, None, :]]
+    off = 3 * kp
+    point_covs = C[lc[:, :, None], off + (2 * jnp.arange(kl))[:, None, None] + jnp.arange(2)[None, None, :]]
     return pose_covs, point_covs
 
 

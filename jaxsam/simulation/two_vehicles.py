@@ -38,19 +38,19 @@ class Scenario(NamedTuple):
     speed: float = 0.3              # m/s
     num_landmarks: int = 24
     area: tuple = (-3.0, -3.0, 9.0, 7.0)   # xmin, ymin, xmax, ymax of the landmark field (m)
-    sigma_v: float = 0.02           # m/s
+    sigma_v: float = 0.03           # m/s
     sigma_vlat: float = 0.01        # m/s
-    sigma_omega: float = 0.01       # rad/s
-    sigma_r: float = 0.03           # m
-    sigma_beta: float = float(np.deg2rad(1.0))   # rad
-    max_range: float = 4.0          # m
+    sigma_omega: float = 0.02       # rad/s
+    sigma_r: float = 0.05           # m
+    sigma_beta: float = float(np.deg2rad(2.0))   # rad
+    max_range: float = 3.5          # m
     fov: float = float(np.deg2rad(240.0))        # full field of view (rad), Hokuyo-like
     rendezvous_range: float = 4.5   # m
     max_rendezvous: int = 5         # mutual pairs kept (spread over the run)
     start_Q: tuple = (6.0, 4.0, float(np.pi))    # Q's first pose in P's frame
     slip_vehicle: int = 1           # which vehicle slips badly (0 = P, 1 = Q, -1 none)
     slip_window: tuple = (0.75, 0.85)            # fraction of the run
-    slip_sigma: float = 0.08        # m/s lateral slip std during the episode (unmodelled)
+    slip_sigma: float = 0.15        # m/s lateral slip std during the episode (unmodelled)
     seed: int = 0                   # layout seed (landmarks)
 
     @property

@@ -24,6 +24,12 @@ kind                variables (slots)          dim   error ``e`` (zero at a perf
 Anchors are pose variables like any other (usually the last ones of the problem).
 ``weight`` (0 or 1 per factor) masks factors without changing the structure, so problems of
 one structure with different active sets (data up to time k) share one compile.
+
+``robust`` (optional, any kind): a robust kernel (:mod:`jaxsam.association.robust`:
+``Huber``, ``Cauchy``, ...) applied in the whitening. ``whitened`` returns
+``sqrt(rho(s)/s) W e`` with ``s = ||W e||^2`` (so the summed squares are the robust cost
+``sum rho(s)``) and ``linearize`` the iteratively reweighted ``sqrt(rho'(s)) (W e, W J)``
+(GTSAM's robust noise model). ``None`` (default) is the quadratic cost, unchanged.
 """
 
 from __future__ import annotations
@@ -100,6 +106,9 @@ class FactorGroup(eqx.Module):
         measurement: ``(k, m)`` measurements ``z``.
         sqrt_info: ``(k, d, d)`` upper-triangular square-root information ``W``.
         weight: ``(k,)`` factor weights (1 active, 0 masked).
+        robust: optional robust kernel (an ``eqx.Module`` with ``rho(s)`` and
+            ``weight(s) = rho'(s)`` of the squared whitened norm ``s``, static threshold);
+            ``None``: quadratic.
     """
 
     kind: str = eqx.field(static=True)
@@ -107,6 +116,7 @@ class FactorGroup(eqx.Module):
     measurement: jax.Array
     sqrt_info: jax.Array
     weight: jax.Array
+    robust: object = None
 
     @property
     def slots(self) -> tuple[str, ...]:
@@ -129,7 +139,10 @@ class FactorGroup(eqx.Module):
     def whitened(self, poses, points):
         """Whitened residuals ``(k, d)``: ``weight * W e``."""
         e = self.errors(poses, points)
-        return self.weight[:, None] * jnp.einsum("kij,kj->ki", self.sqrt_info, e)
+        r = jnp.einsum("kij,kj->ki", self.sqrt_info, e)
+        if self.robust is not None:
+            r = self.robust.scale(jnp.sum(r * r, axis=-1))[:, None] * r
+        return self.weight[:, None] * r
 
     def linearize(self, poses, points):
         """Whitened residuals ``(k, d)`` and Jacobian blocks, one ``(k, d, dim(slot))`` per slot."""
@@ -144,6 +157,9 @@ class FactorGroup(eqx.Module):
 
         e, jacs = jax.vmap(one)(*args, self.measurement)
         w = self.weight[:, None, None] * self.sqrt_info
+        if self.robust is not None:
+            rw = jnp.einsum("kij,kj->ki", self.sqrt_info, e)
+            w = jnp.sqrt(self.robust.weight(jnp.sum(rw * rw, axis=-1)))[:, None, None] * w
         r = jnp.einsum("kij,kj->ki", w, e)
         J = tuple(jnp.einsum("kij,kjl->kil", w, Jb) for Jb in jacs)
         return r, J
@@ -220,32 +236,38 @@ def _sqrt_info(name, k, d, sqrt_info=None, information=None, covariance=None):
     return sqrt_information_from_covariance(m)
 
 
-def _group(kind, name, indices, z, W, weight=None):
+def _group(kind, name, indices, z, W, weight=None, robust=None):
     k = z.shape[0]
     w = jnp.ones((k,)) if weight is None else jnp.asarray(weight, dtype=jnp.float64)
     if w.shape != (k,):
         raise ValueError(f"{name}: weight must have shape ({k},), got {w.shape}")
-    return FactorGroup(kind=kind, indices=tuple(indices), measurement=z, sqrt_info=W, weight=w)
+    if robust is not None and not (callable(getattr(robust, "rho", None)) and
+                                   callable(getattr(robust, "weight", None)) and
+                                   callable(getattr(robust, "scale", None))):
+        raise ValueError(f"{name}: robust must be a kernel with rho, weight and scale methods "
+                         f"(e.g. jaxsam.association.Huber(1.345)), got {type(robust).__name__}")
+    return FactorGroup(kind=kind, indices=tuple(indices), measurement=z, sqrt_info=W, weight=w,
+                       robust=robust)
 
 
-def between_factors(i, j, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+def between_factors(i, j, z, *, sqrt_info=None, information=None, covariance=None, weight=None, robust=None):
     """Relative-pose factors (g2o EDGE_SE2): ``z`` ``(k, 3)`` is pose ``j`` in the frame of ``i``."""
     z = _check_array("between_factors z", z, (3,))
     k = z.shape[0]
     idx = (_as_index("between_factors i", i, k), _as_index("between_factors j", j, k))
     W = _sqrt_info("between_factors", k, 3, sqrt_info, information, covariance)
-    return _group("between", "between_factors", idx, z, W, weight)
+    return _group("between", "between_factors", idx, z, W, weight, robust)
 
 
-def prior_factors(i, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+def prior_factors(i, z, *, sqrt_info=None, information=None, covariance=None, weight=None, robust=None):
     """Pose priors (g2o EDGE_PRIOR_SE2) ``z`` ``(k, 3)``."""
     z = _check_array("prior_factors z", z, (3,))
     k = z.shape[0]
     W = _sqrt_info("prior_factors", k, 3, sqrt_info, information, covariance)
-    return _group("prior", "prior_factors", (_as_index("prior_factors i", i, k),), z, W, weight)
+    return _group("prior", "prior_factors", (_as_index("prior_factors i", i, k),), z, W, weight, robust)
 
 
-def motion_factors(i, j, controls, dt, sigmas, *, weight=None):
+def motion_factors(i, j, controls, dt, sigmas, *, weight=None, robust=None):
     """Constant-turn motion factors (eq. 4-7) from pose ``i`` to pose ``j``.
 
     Args:
@@ -262,16 +284,16 @@ def motion_factors(i, j, controls, dt, sigmas, *, weight=None):
     _check_positive("motion_factors dt", dt)
     z, W = jax.vmap(motion_edge)(controls, dtv, sig)
     idx = (_as_index("motion_factors i", i, k), _as_index("motion_factors j", j, k))
-    return _group("between", "motion_factors", idx, z, W, weight)
+    return _group("between", "motion_factors", idx, z, W, weight, robust)
 
 
-def point_factors(pose, point, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+def point_factors(pose, point, z, *, sqrt_info=None, information=None, covariance=None, weight=None, robust=None):
     """Cartesian observations (eq. 13, g2o EDGE_SE2_XY): ``z`` ``(k, 2)`` in the body frame."""
     z = _check_array("point_factors z", z, (2,))
     k = z.shape[0]
     W = _sqrt_info("point_factors", k, 2, sqrt_info, information, covariance)
     idx = (_as_index("point_factors pose", pose, k), _as_index("point_factors point", point, k))
-    return _group("point", "point_factors", idx, z, W, weight)
+    return _group("point", "point_factors", idx, z, W, weight, robust)
 
 
 def _range_bearing_zw(name, ranges, bearings, sigma_r, sigma_beta):
@@ -288,41 +310,41 @@ def _range_bearing_zw(name, ranges, bearings, sigma_r, sigma_beta):
     return z, W
 
 
-def range_bearing_factors(pose, point, ranges, bearings, sigma_r, sigma_beta, *, weight=None):
+def range_bearing_factors(pose, point, ranges, bearings, sigma_r, sigma_beta, *, weight=None, robust=None):
     """Range-bearing measurements turned Cartesian (eq. 9, 11), same-frame pose and point."""
     z, W = _range_bearing_zw("range_bearing_factors", ranges, bearings, sigma_r, sigma_beta)
     k = z.shape[0]
     idx = (_as_index("range_bearing_factors pose", pose, k),
            _as_index("range_bearing_factors point", point, k))
-    return _group("point", "range_bearing_factors", idx, z, W, weight)
+    return _group("point", "range_bearing_factors", idx, z, W, weight, robust)
 
 
 def anchored_range_bearing_factors(pose, anchor, point, ranges, bearings, sigma_r, sigma_beta,
-                                   *, weight=None):
+                                   *, weight=None, robust=None):
     """Range-bearing to a common-frame point from a pose in a vehicle frame with ``anchor``."""
     z, W = _range_bearing_zw("anchored_range_bearing_factors", ranges, bearings, sigma_r, sigma_beta)
     k = z.shape[0]
     n = "anchored_range_bearing_factors"
     idx = (_as_index(f"{n} pose", pose, k), _as_index(f"{n} anchor", anchor, k),
            _as_index(f"{n} point", point, k))
-    return _group("anchored_point", n, idx, z, W, weight)
+    return _group("anchored_point", n, idx, z, W, weight, robust)
 
 
 def rendezvous_factors(pose_a, anchor_a, pose_b, anchor_b, ranges, bearings, sigma_r, sigma_beta,
-                       *, weight=None):
+                       *, weight=None, robust=None):
     """Rendezvous: vehicle a at ``pose_a`` measures range/bearing to vehicle b's centre."""
     z, W = _range_bearing_zw("rendezvous_factors", ranges, bearings, sigma_r, sigma_beta)
     k = z.shape[0]
     n = "rendezvous_factors"
     idx = tuple(_as_index(f"{n} {nm}", v, k) for nm, v in
                 (("pose_a", pose_a), ("anchor_a", anchor_a), ("pose_b", pose_b), ("anchor_b", anchor_b)))
-    return _group("rendezvous", n, idx, z, W, weight)
+    return _group("rendezvous", n, idx, z, W, weight, robust)
 
 
-def point_prior_factors(point, z, *, sqrt_info=None, information=None, covariance=None, weight=None):
+def point_prior_factors(point, z, *, sqrt_info=None, information=None, covariance=None, weight=None, robust=None):
     """Priors on points ``z`` ``(k, 2)``."""
     z = _check_array("point_prior_factors z", z, (2,))
     k = z.shape[0]
     W = _sqrt_info("point_prior_factors", k, 2, sqrt_info, information, covariance)
     return _group("point_prior", "point_prior_factors", (_as_index("point_prior_factors point", point, k),),
-                  z, W, weight)
+                  z, W, weight, robust)

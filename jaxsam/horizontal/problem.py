@@ -193,7 +193,8 @@ def stack_problems(problems) -> Problem:
             kind=g0.kind, indices=g0.indices,
             measurement=jnp.stack([p.groups[gi].measurement for p in problems]),
             sqrt_info=jnp.stack([p.groups[gi].sqrt_info for p in problems]),
-            weight=jnp.stack([p.groups[gi].weight for p in problems])))
+            weight=jnp.stack([p.groups[gi].weight for p in problems]),
+            robust=getattr(g0, "robust", None)))
     return Problem(groups=tuple(groups), num_poses=p0.num_poses, num_points=p0.num_points,
                    fixed_poses=p0.fixed_poses, fixed_points=p0.fixed_points, gauge_note=p0.gauge_note)
 

@@ -1,0 +1,508 @@
+"""g2o 2D files: read into a :class:`~jaxsam.horizontal.Problem`, write optimised vertices back.
+
+Records and g2o's own error conventions (so :func:`jaxsam.horizontal.cost` of a read file
+equals g2o's ``chi2 = sum e^T Omega e``):
+
+=================  ======================================  ======================================
+record             fields                                  factor kind / error ``e``
+=================  ======================================  ======================================
+``VERTEX_SE2``     ``id x y theta``                        a pose ``[x, y, psi]`` (m, m, rad)
+``VERTEX_XY``      ``id x y``                              a point (m)
+``EDGE_SE2``       ``i j dx dy dth I11 I12 I13 I22 I23     ``between``: ``t2v(z^-1 (x_i^-1 x_j))``
+                   I33``
+``EDGE_SE2_XY``    ``i j x y I11 I12 I22``                 ``point``: ``x_i^-1 l_j - z`` (body
+                                                           frame of pose ``i``)
+``EDGE_PRIOR_SE2`` ``i x y th I11 I12 I13 I22 I23 I33``    ``prior``: ``t2v(z^-1 x_i)``
+``FIX``            ``id [id ...]``                         the vertices are held fixed
+=================  ======================================  ======================================
+
+Information matrices are the upper triangle of ``Omega``, row-major; they must be positive
+definite. Pose and point vertex ids share one id space; a pose's index in the problem is its
+rank among the ``VERTEX_SE2`` lines in file order (likewise for points), and the maps back to
+the ids are kept so :func:`write_g2o` writes the original ids and every input line (other
+records, comments and unknown record types verbatim; vertices with their new values).
+
+Parsing is vectorised per record type (one ``str.split`` per line, then NumPy), so files of
+many thousand vertices (Victoria Park, M3500) load in a fraction of a second. Everything here
+runs outside ``jit``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from ..horizontal.factors import FactorGroup
+from ..horizontal.problem import Problem, Values, cost
+
+__all__ = ["G2oGraph", "G2oError", "read_g2o", "parse_g2o", "write_g2o", "format_g2o",
+           "g2o_chi2"]
+
+# record -> number of whitespace-separated fields including the tag
+_FIELDS = {"VERTEX_SE2": 5, "VERTEX_XY": 4, "EDGE_SE2": 12, "EDGE_SE2_XY": 8,
+           "EDGE_PRIOR_SE2": 11}
+# record -> number of leading integer id fields (after the tag)
+_NIDS = {"VERTEX_SE2": 1, "VERTEX_XY": 1, "EDGE_SE2": 2, "EDGE_SE2_XY": 2, "EDGE_PRIOR_SE2": 1}
+_POSE, _POINT = 0, 1
+
+
+class G2oError(ValueError):
+    """A malformed g2o file; the message names the file, the line and the problem."""
+
+
+@dataclass(frozen=True, eq=False)
+class G2oGraph:
+    """A g2o file read into a jaxsam problem.
+
+    Attributes:
+        path: the file's name (as given) for messages.
+        problem: the :class:`Problem`; groups in the order ``between`` (EDGE_SE2), ``point``
+            (EDGE_SE2_XY), ``prior`` (EDGE_PRIOR_SE2), empty ones dropped.
+        values: initial :class:`Values` from the vertices, ``poses`` ``(N, 3)``,
+            ``points`` ``(M, 2)``.
+        pose_ids: ``(N,)`` int64 g2o id of each pose index.
+        point_ids: ``(M,)`` int64 g2o id of each point index.
+        lines: every line of the file, without line ends.
+        pose_lines, point_lines: ``(N,)``, ``(M,)`` 0-based index into ``lines`` of each
+            vertex's record.
+        factor_lines: kind -> ``(k,)`` 0-based line index of each factor of that group.
+        unknown: record tag -> count of lines skipped as unknown.
+    """
+
+    path: str
+    problem: Problem
+    values: Values
+    pose_ids: np.ndarray
+    point_ids: np.ndarray
+    lines: tuple
+    pose_lines: np.ndarray
+    point_lines: np.ndarray
+    factor_lines: dict = field(default_factory=dict)
+    unknown: dict = field(default_factory=dict)
+
+    @property
+    def num_poses(self) -> int:
+        return int(self.pose_ids.shape[0])
+
+    @property
+    def num_points(self) -> int:
+        return int(self.point_ids.shape[0])
+
+    def pose_index(self, vertex_id: int) -> int:
+        """Index into ``values.poses`` of the ``VERTEX_SE2`` with g2o id ``vertex_id``."""
+        return _lookup(self.pose_ids, vertex_id, "VERTEX_SE2")
+
+    def point_index(self, vertex_id: int) -> int:
+        """Index into ``values.points`` of the ``VERTEX_XY`` with g2o id ``vertex_id``."""
+        return _lookup(self.point_ids, vertex_id, "VERTEX_XY")
+
+
+def _lookup(ids, vertex_id, what):
+    hit = np.flatnonzero(ids == int(vertex_id))
+    if hit.size == 0:
+        raise KeyError(f"no {what} with id {vertex_id}")
+    return int(hit[0])
+
+
+def g2o_chi2(graph: G2oGraph, values: Values | None = None) -> float:
+    """g2o's ``chi2 = sum_k e_k^T Omega_k e_k`` of the file at ``values`` (default: initial)."""
+    return float(cost(graph.problem, graph.values if values is None else values))
+
+
+# --- reading ----------------------------------------------------------------------------
+
+def read_g2o(path, *, gauge: str = "auto", missing_vertices: str = "error") -> G2oGraph:
+    """Read a 2D g2o file.
+
+    Args:
+        path: file name.
+        gauge: as in :func:`jaxsam.horizontal.make_problem`: with ``"auto"``, a file with no ``FIX`` and
+            no ``EDGE_PRIOR_SE2`` holds its first pose fixed (and warns).
+
+    Raises:
+        G2oError: a malformed line (too few or too many fields, a field that is not a number
+            or not an integer id, NaN/inf, an edge referring to an unknown vertex id or to a
+            vertex of the wrong type, a duplicate vertex id, an information matrix that is
+            not positive definite), naming the file and the 1-based line number.
+        missing_vertices: ``"error"`` (default): an edge to an undefined vertex id is an
+            error; ``"odometry"``: such vertices are created (files like M3500 carry only
+            edges), poses initialised by composing ``EDGE_SE2`` measurements along a
+            breadth-first spanning tree from the defined poses (or from the lowest id, at
+            the origin), points from their first ``EDGE_SE2_XY``; :func:`write_g2o` writes
+            them as new ``VERTEX_*`` lines at the top of the file.
+        OSError: the file cannot be read.
+    Warns:
+        UserWarning: unknown record types were skipped (one warning with the counts).
+    """
+    path = str(path)
+    with open(path, "r", encoding="utf-8", errors="strict") as f:
+        text = f.read()
+    return parse_g2o(text, name=path, gauge=gauge, missing_vertices=missing_vertices)
+
+
+def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
+              missing_vertices: str = "error") -> G2oGraph:
+    """Parse the contents of a g2o file (see :func:`read_g2o`); ``name`` is used in messages."""
+    lines = tuple(text.splitlines())
+    rows: dict[str, list] = {t: [] for t in _FIELDS}
+    rowline: dict[str, list] = {t: [] for t in _FIELDS}
+    fix_rows, fix_lines = [], []
+    unknown: dict[str, int] = {}
+    for n, line in enumerate(lines):
+        tok = line.split()
+        if not tok or tok[0].startswith("#"):
+            continue
+        tag = tok[0]
+        if tag in rows:
+            rows[tag].append(tok)
+            rowline[tag].append(n)
+        elif tag == "FIX":
+            fix_rows.append(tok)
+            fix_lines.append(n)
+        else:
+            unknown[tag] = unknown.get(tag, 0) + 1
+
+    def err(line_idx, msg):
+        return G2oError(f"{name}:{line_idx + 1}: {msg}")
+
+    parsed = {}
+    for tag, toks in rows.items():
+        parsed[tag] = _parse_block(tag, toks, np.asarray(rowline[tag], dtype=np.int64), err)
+
+    # vertices: one id space
+    pid, pval, pline = parsed["VERTEX_SE2"]
+    lid, lval, lline = parsed["VERTEX_XY"]
+    pid, lid = pid[:, 0], lid[:, 0]
+    if missing_vertices not in ("error", "odometry"):
+        raise ValueError(f"parse_g2o: missing_vertices must be 'error' or 'odometry', "
+                         f"got {missing_vertices!r}")
+    if missing_vertices == "odometry":
+        # vertices that edges refer to but no VERTEX_* line defines: created, line -1,
+        # values filled in below from the edges
+        known = np.concatenate([pid, lid])
+        pref = np.concatenate([parsed["EDGE_SE2"][0].reshape(-1), parsed["EDGE_PRIOR_SE2"][0].reshape(-1),
+                               parsed["EDGE_SE2_XY"][0][:, 0]])
+        lref = parsed["EDGE_SE2_XY"][0][:, 1]
+        new_p = np.setdiff1d(np.unique(pref), known)
+        new_l = np.setdiff1d(np.setdiff1d(np.unique(lref), known), new_p)
+        if new_p.size or new_l.size:
+            pid = np.concatenate([pid, new_p])
+            pval = np.concatenate([pval, np.full((new_p.size, 3), np.nan)])
+            pline = np.concatenate([pline, np.full(new_p.size, -1, np.int64)])
+            lid = np.concatenate([lid, new_l])
+            lval = np.concatenate([lval, np.full((new_l.size, 2), np.nan)])
+            lline = np.concatenate([lline, np.full(new_l.size, -1, np.int64)])
+    all_ids = np.concatenate([pid, lid])
+    all_lines = np.concatenate([pline, lline])
+    all_kind = np.concatenate([np.full(pid.shape, _POSE), np.full(lid.shape, _POINT)])
+    all_index = np.concatenate([np.arange(pid.size), np.arange(lid.size)])
+    order = np.lexsort((all_lines, all_ids))
+    sid = all_ids[order]
+    dup = np.flatnonzero(sid[1:] == sid[:-1])
+    if dup.size:
+        first, second = all_lines[order][dup], all_lines[order][dup + 1]
+        k = int(np.argmin(second))
+        raise err(int(second[k]), f"duplicate vertex id {int(sid[dup[k] + 1])} "
+                                  f"(first defined on line {int(first[k]) + 1})")
+    skind, sindex = all_kind[order], all_index[order]
+
+    def resolve(ids, want, lines_, tag, slot):
+        """g2o ids -> pose/point indices, checking existence and vertex type."""
+        if ids.size == 0:
+            return ids.astype(np.int64)
+        pos = np.searchsorted(sid, ids)
+        pos_c = np.minimum(pos, max(sid.size - 1, 0))
+        found = (pos < sid.size) & (sid[pos_c] == ids) if sid.size else np.zeros(ids.shape, bool)
+        if not found.all():
+            b = int(np.flatnonzero(~found)[0])
+            raise err(int(lines_[b]), f"{tag} refers to unknown vertex id {int(ids[b])} ({slot})")
+        kinds = skind[pos_c]
+        if np.any(kinds != want):
+            b = int(np.flatnonzero(kinds != want)[0])
+            need, got = ("VERTEX_SE2", "VERTEX_XY") if want == _POSE else ("VERTEX_XY", "VERTEX_SE2")
+            raise err(int(lines_[b]), f"{tag} {slot} id {int(ids[b])} is a {got}, expected a {need}")
+        return sindex[pos_c].astype(np.int64)
+
+    groups, factor_lines = [], {}
+    eid, eval_, eline = parsed["EDGE_SE2"]
+    if eline.size:
+        i = resolve(eid[:, 0], _POSE, eline, "EDGE_SE2", "first vertex")
+        j = resolve(eid[:, 1], _POSE, eline, "EDGE_SE2", "second vertex")
+        W = _sqrt_info(eval_[:, 3:], 3, eline, "EDGE_SE2", err)
+        groups.append(_group("between", (i, j), eval_[:, :3], W))
+        factor_lines["between"] = eline
+    oid, oval, oline = parsed["EDGE_SE2_XY"]
+    if oline.size:
+        i = resolve(oid[:, 0], _POSE, oline, "EDGE_SE2_XY", "pose")
+        j = resolve(oid[:, 1], _POINT, oline, "EDGE_SE2_XY", "point")
+        W = _sqrt_info(oval[:, 2:], 2, oline, "EDGE_SE2_XY", err)
+        groups.append(_group("point", (i, j), oval[:, :2], W))
+        factor_lines["point"] = oline
+    rid, rval, rline = parsed["EDGE_PRIOR_SE2"]
+    if rline.size:
+        i = resolve(rid[:, 0], _POSE, rline, "EDGE_PRIOR_SE2", "vertex")
+        W = _sqrt_info(rval[:, 3:], 3, rline, "EDGE_PRIOR_SE2", err)
+        groups.append(_group("prior", (i,), rval[:, :3], W))
+        factor_lines["prior"] = rline
+
+    if np.isnan(pval).any() or np.isnan(lval).any():
+        pval, lval = _initialise(pval, lval, groups)
+
+    fixed_p = np.zeros(pid.size, bool)
+    fixed_l = np.zeros(lid.size, bool)
+    for tok, n in zip(fix_rows, fix_lines):
+        if len(tok) < 2:
+            raise err(n, "FIX: too few fields (expected at least one vertex id)")
+        ids = _ints(tok[1:], n, "FIX", err)
+        if not sid.size:
+            raise err(n, f"FIX refers to unknown vertex id {int(ids[0])}")
+        pos = np.minimum(np.searchsorted(sid, ids), sid.size - 1)
+        bad = sid[pos] != ids
+        if bad.any():
+            raise err(n, f"FIX refers to unknown vertex id {int(ids[np.flatnonzero(bad)[0]])}")
+        fixed_p[sindex[pos][skind[pos] == _POSE]] = True
+        fixed_l[sindex[pos][skind[pos] == _POINT]] = True
+
+    # A vertex no factor touches has a singular normal-equation block: hold it fixed
+    # (after the gauge decision, which only FIX records and priors take part in).
+    used_p = np.zeros(pid.size, bool)
+    used_l = np.zeros(lid.size, bool)
+    for g in groups:
+        for slot, idx in zip(g.slots, g.indices):
+            (used_p if slot == "pose" else used_l)[np.asarray(idx)] = True
+    lonely = np.concatenate([pid[~used_p & ~fixed_p], lid[~used_l & ~fixed_l]])
+    if unknown:
+        total = sum(unknown.values())
+        detail = ", ".join(f"{t}: {c}" for t, c in sorted(unknown.items()))
+        warnings.warn(f"{name}: skipped {total} records of unknown type ({detail})", stacklevel=3)
+
+    # the gauge rule of make_problem (built here without its per-shape JAX compiles)
+    if gauge not in ("auto", "none"):
+        raise ValueError(f"parse_g2o: gauge must be 'auto' or 'none', got {gauge!r}")
+    note = ""
+    has_prior = any(g.kind == "prior" for g in groups)
+    if gauge == "auto" and not has_prior and not fixed_p.any() and pid.size:
+        fixed_p[0] = True
+        note = "no prior and no fixed variable: holding pose 0 fixed (gauge)"
+        warnings.warn(f"{name}: jaxsam: {note} (g2o id {int(pid[0])})", stacklevel=3)
+    if lonely.size:
+        warnings.warn(f"{name}: {lonely.size} vertices are in no edge and are held fixed "
+                      f"(ids {', '.join(map(str, lonely[:10].tolist()))}"
+                      f"{', ...' if lonely.size > 10 else ''})", stacklevel=3)
+        fixed_p |= ~used_p
+        fixed_l |= ~used_l
+    problem = Problem(groups=tuple(groups), num_poses=int(pid.size), num_points=int(lid.size),
+                      fixed_poses=_dev(fixed_p), fixed_points=_dev(fixed_l), gauge_note=note)
+    values = Values(np.asarray(pval, dtype=np.float64).reshape(-1, 3),
+                    np.asarray(lval, dtype=np.float64).reshape(-1, 2))
+    values = Values(_dev(values.poses), _dev(values.points))
+    return G2oGraph(path=name, problem=problem, values=values, pose_ids=pid, point_ids=lid,
+                    lines=lines, pose_lines=pline, point_lines=lline,
+                    factor_lines=factor_lines, unknown=unknown)
+
+
+def _dev(a):
+    """NumPy -> device array without a compile (``jnp.asarray`` compiles once per shape)."""
+    return jax.device_put(np.ascontiguousarray(a))
+
+
+def _group(kind, idx, z, W):
+    """A :class:`FactorGroup` from arrays already validated here (no JAX compile on load)."""
+    return FactorGroup(kind=kind, indices=tuple(_dev(a.astype(np.int32)) for a in idx),
+                       measurement=_dev(np.asarray(z, np.float64)),
+                       sqrt_info=_dev(np.asarray(W, np.float64)),
+                       weight=_dev(np.ones(z.shape[0])))
+
+
+def _initialise(pval, lval, groups):
+    """Fill NaN (created) vertices: poses by a BFS spanning tree of the between edges."""
+    from collections import deque
+
+    pval, lval = pval.copy(), lval.copy()
+    bet = [g for g in groups if g.kind == "between"]
+    n = pval.shape[0]
+    adj = [[] for _ in range(n)]
+    if bet:
+        gi, gj = (np.asarray(a) for a in bet[0].indices)
+        z = np.asarray(bet[0].measurement)
+        for e, (a, b) in enumerate(zip(gi.tolist(), gj.tolist())):
+            adj[a].append((b, e, True))
+            adj[b].append((a, e, False))
+    done = ~np.isnan(pval).any(1)
+    queue = deque(np.flatnonzero(done).tolist())
+    while True:
+        while queue:
+            a = queue.popleft()
+            for b, e, forward in adj[a]:
+                if done[b]:
+                    continue
+                if forward:
+                    pval[b] = _np_compose(pval[a], z[e])
+                else:
+                    pval[b] = _np_compose(pval[a], _np_inverse(z[e]))
+                done[b] = True
+                queue.append(b)
+        rest = np.flatnonzero(~done)
+        if not rest.size:
+            break
+        pval[rest[0]] = 0.0  # a component without a defined vertex: start at the origin
+        done[rest[0]] = True
+        queue.append(int(rest[0]))
+    missing = np.isnan(lval).any(1)
+    if missing.any():
+        for g in groups:
+            if g.kind != "point":
+                continue
+            pi, li = (np.asarray(a) for a in g.indices)
+            z = np.asarray(g.measurement)
+            for a, b, zz in zip(pi.tolist(), li.tolist(), z):
+                if missing[b]:
+                    c, s_ = np.cos(pval[a, 2]), np.sin(pval[a, 2])
+                    lval[b] = pval[a, :2] + np.array([c * zz[0] - s_ * zz[1], s_ * zz[0] + c * zz[1]])
+                    missing[b] = False
+    return pval, lval
+
+
+def _np_compose(a, b):
+    c, s = np.cos(a[2]), np.sin(a[2])
+    t = a[2] + b[2]
+    return np.array([a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1],
+                     np.arctan2(np.sin(t), np.cos(t))])
+
+
+def _np_inverse(a):
+    c, s = np.cos(a[2]), np.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], -a[2]])
+
+
+def _ints(fields, line_idx, tag, err):
+    try:
+        return np.asarray(fields, dtype=np.int64)
+    except ValueError:
+        for f_ in fields:
+            try:
+                int(f_)
+            except ValueError:
+                raise err(line_idx, f"{tag}: vertex id {f_!r} is not an integer") from None
+        raise
+
+
+def _parse_block(tag, toks, line_idx, err):
+    """Rows of one record type -> (ids (k, nid) int64, floats (k, nf) float64, line indices)."""
+    nf, nid = _FIELDS[tag], _NIDS[tag]
+    if not toks:
+        return (np.zeros((0, nid), np.int64), np.zeros((0, nf - 1 - nid)), line_idx)
+    lens = np.fromiter((len(t) for t in toks), dtype=np.int64, count=len(toks))
+    if np.any(lens != nf):
+        b = int(np.flatnonzero(lens != nf)[0])
+        what = "too few" if lens[b] < nf else "too many"
+        raise err(int(line_idx[b]), f"{tag}: {what} fields (expected {nf} including the tag, "
+                                    f"got {int(lens[b])})")
+    arr = np.asarray(toks, dtype=object)[:, 1:].astype(str)
+    try:
+        ids = arr[:, :nid].astype(np.int64)
+    except ValueError:
+        for r in range(arr.shape[0]):
+            _ints(arr[r, :nid], int(line_idx[r]), tag, err)
+        raise
+    try:
+        vals = arr[:, nid:].astype(np.float64)
+    except ValueError:
+        for r in range(arr.shape[0]):
+            for c, s in enumerate(arr[r, nid:]):
+                try:
+                    float(s)
+                except ValueError:
+                    raise err(int(line_idx[r]), f"{tag}: field {nid + c + 2} ({s!r}) is not "
+                                                "a number") from None
+        raise
+    bad = ~np.isfinite(vals)
+    if bad.any():
+        r, c = np.argwhere(bad)[0]
+        raise err(int(line_idx[r]), f"{tag}: field {nid + c + 2} is {arr[r, nid + c]!r} "
+                                    "(NaN or infinite values are not allowed)")
+    return ids, vals, line_idx
+
+
+_TRIU = {3: np.triu_indices(3), 2: np.triu_indices(2)}
+
+
+def _sqrt_info(upper, d, line_idx, tag, err):
+    """Upper-triangle rows ``(k, d(d+1)/2)`` -> upper-triangular ``W`` ``(k, d, d)``, ``W^T W = Omega``."""
+    k = upper.shape[0]
+    r, c = _TRIU[d]
+    om = np.zeros((k, d, d))
+    om[:, r, c] = upper
+    om[:, c, r] = upper
+    ev = np.linalg.eigvalsh(om)
+    bad = ~(ev[:, 0] > 0)
+    if bad.any():
+        b = int(np.flatnonzero(bad)[0])
+        raise err(int(line_idx[b]), f"{tag}: information matrix is not positive definite "
+                                    f"(smallest eigenvalue {ev[b, 0]:.6g})")
+    L = np.linalg.cholesky(om)
+    return np.swapaxes(L, -1, -2)
+
+
+# --- writing ----------------------------------------------------------------------------
+
+def _fmt(a) -> list:
+    return [repr(float(x)) for x in a]
+
+
+def format_g2o(graph: G2oGraph, values: Values | None = None) -> str:
+    """The file's text with every vertex line replaced by ``values`` (default: initial).
+
+    All other lines (edges, FIX, comments, unknown records) are kept verbatim. Floats are
+    written with Python's shortest round-trip repr, so reading back gives the same values.
+    """
+    values = graph.values if values is None else values
+    poses = np.asarray(values.poses, dtype=np.float64)
+    points = np.asarray(values.points, dtype=np.float64).reshape(-1, 2)
+    if poses.shape != (graph.num_poses, 3) or points.shape != (graph.num_points, 2):
+        raise ValueError(f"format_g2o: values have shapes {poses.shape}, {points.shape}; "
+                         f"{graph.path} has {graph.num_poses} poses and {graph.num_points} points")
+    if not (np.all(np.isfinite(poses)) and np.all(np.isfinite(points))):
+        raise ValueError("format_g2o: non-finite values")
+    out = list(graph.lines)
+    head = []  # created vertices (line -1) go first, poses then points, in index order
+    for n, vid, (x, y, t) in zip(graph.pose_lines.tolist(), graph.pose_ids.tolist(), poses.tolist()):
+        rec = f"VERTEX_SE2 {vid} {x!r} {y!r} {t!r}"
+        if n < 0:
+            head.append(rec)
+        else:
+            out[n] = rec
+    for n, vid, (x, y) in zip(graph.point_lines.tolist(), graph.point_ids.tolist(), points.tolist()):
+        rec = f"VERTEX_XY {vid} {x!r} {y!r}"
+        if n < 0:
+            head.append(rec)
+        else:
+            out[n] = rec
+    out = head + out
+    return "\n".join(out) + ("\n" if out else "")
+
+
+def write_g2o(path, graph: G2oGraph, values: Values | None = None) -> None:
+    """Write ``graph`` with vertex ``values`` to ``path`` atomically (temp file + rename).
+
+    Every input line is kept: vertices get the new values with their original ids, all
+    other records are written verbatim.
+    """
+    text = format_g2o(graph, values)
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
+                               prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise

@@ -35,6 +35,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -112,7 +113,12 @@ def _lookup(ids, vertex_id, what):
 
 def g2o_chi2(graph: G2oGraph, values: Values | None = None) -> float:
     """g2o's ``chi2 = sum_k e_k^T Omega_k e_k`` of the file at ``values`` (default: initial)."""
-    return float(cost(graph.problem, graph.values if values is None else values))
+    v = graph.values if values is None else values
+    return float(_cost_jit(graph.problem, Values(jax.device_put(np.asarray(v.poses, np.float64)),
+                                                 jax.device_put(np.asarray(v.points, np.float64)))))
+
+
+_cost_jit = eqx.filter_jit(cost)
 
 
 # --- reading ----------------------------------------------------------------------------
@@ -389,7 +395,7 @@ def _ints(fields, line_idx, tag, err):
             try:
                 int(f_)
             except ValueError:
-                raise err(line_idx, f"{tag}: vertex id {f_!r} is not an integer") from None
+                raise err(line_idx, f"{tag}: vertex id {str(f_)!r} is not an integer") from None
         raise
 
 
@@ -419,13 +425,13 @@ def _parse_block(tag, toks, line_idx, err):
                 try:
                     float(s)
                 except ValueError:
-                    raise err(int(line_idx[r]), f"{tag}: field {nid + c + 2} ({s!r}) is not "
+                    raise err(int(line_idx[r]), f"{tag}: field {nid + c + 2} ({str(s)!r}) is not "
                                                 "a number") from None
         raise
     bad = ~np.isfinite(vals)
     if bad.any():
         r, c = np.argwhere(bad)[0]
-        raise err(int(line_idx[r]), f"{tag}: field {nid + c + 2} is {arr[r, nid + c]!r} "
+        raise err(int(line_idx[r]), f"{tag}: field {nid + c + 2} is {str(arr[r, nid + c])!r} "
                                     "(NaN or infinite values are not allowed)")
     return ids, vals, line_idx
 

@@ -43,7 +43,7 @@ from ..horizontal.factors import FactorGroup
 from ..horizontal.problem import Problem, Values, cost
 
 __all__ = ["G2oGraph", "G2oError", "read_g2o", "parse_g2o", "write_g2o", "format_g2o",
-           "g2o_chi2"]
+           "g2o_chi2", "to_gtsam", "from_gtsam", "gtsam_error_from_g2o"]
 
 # record -> number of whitespace-separated fields including the tag
 _FIELDS = {"VERTEX_SE2": 5, "VERTEX_XY": 4, "EDGE_SE2": 12, "EDGE_SE2_XY": 8,
@@ -512,3 +512,100 @@ def write_g2o(path, graph: G2oGraph, values: Values | None = None) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+# --- GTSAM bridge (cross-checks and benchmarks; gtsam is an optional dependency) ---------
+
+def to_gtsam(graph: G2oGraph, values: Values | None = None, *, gauge_sigma: float = 1e-6):
+    """The same problem as a GTSAM factor graph, keys = g2o vertex ids.
+
+    - ``EDGE_SE2`` -> ``BetweenFactorPose2``, ``EDGE_PRIOR_SE2`` -> ``PriorFactorPose2``,
+      noise ``Gaussian.Information(Omega)``. GTSAM's error is ``Logmap(z^-1 x_i^-1 x_j)``
+      (``Logmap(z^-1 x)`` for priors), g2o's ``t2v(...)``: the same zero set, and equal up to
+      the translation being multiplied by ``V(theta_e)^-1`` (:func:`gtsam_error_from_g2o`),
+      so the costs differ slightly away from a zero-residual fit.
+    - ``EDGE_SE2_XY`` -> ``CustomFactor`` with g2o's exact error ``x_i^-1 l_j - z``
+      (Python callback: slow, but the same cost function).
+    - fixed vertices (FIX, gauge) -> priors with standard deviation ``gauge_sigma``, in a
+      separate graph so costs can be compared without them.
+
+    Returns:
+        ``(cost_graph, gauge_graph, initial)``: two ``gtsam.NonlinearFactorGraph`` and the
+        ``gtsam.Values`` at ``values`` (default: the file's initial values). Solve
+        ``cost_graph + gauge_graph``; ``2 * cost_graph.error(v)`` is GTSAM's chi2.
+    """
+    import gtsam
+
+    v = graph.values if values is None else values
+    poses, points = np.asarray(v.poses), np.asarray(v.points).reshape(-1, 2)
+    pid, lid = graph.pose_ids.tolist(), graph.point_ids.tolist()
+    initial = gtsam.Values()
+    for k, p in zip(pid, poses):
+        initial.insert(k, gtsam.Pose2(*p))
+    for k, p in zip(lid, points):
+        initial.insert(k, np.asarray(p, dtype=np.float64))
+    fg, gauge = gtsam.NonlinearFactorGraph(), gtsam.NonlinearFactorGraph()
+    Gauss = gtsam.noiseModel.Gaussian.Information
+    for g in graph.problem.groups:
+        z = np.asarray(g.measurement)
+        W = np.asarray(g.sqrt_info)
+        info = np.einsum("kji,kjl->kil", W, W)
+        idx = [np.asarray(a).tolist() for a in g.indices]
+        keep = np.asarray(g.weight) > 0
+        for n in np.flatnonzero(keep).tolist():
+            if g.kind == "between":
+                fg.add(gtsam.BetweenFactorPose2(pid[idx[0][n]], pid[idx[1][n]],
+                                                gtsam.Pose2(*z[n]), Gauss(info[n])))
+            elif g.kind == "prior":
+                fg.add(gtsam.PriorFactorPose2(pid[idx[0][n]], gtsam.Pose2(*z[n]), Gauss(info[n])))
+            elif g.kind == "point":
+                fg.add(gtsam.CustomFactor(Gauss(info[n]), [pid[idx[0][n]], lid[idx[1][n]]],
+                                          _xy_error(z[n].copy())))
+            else:  # not produced by the reader
+                raise ValueError(f"to_gtsam: factor kind {g.kind!r} has no GTSAM counterpart here")
+    fixed_p = np.flatnonzero(np.asarray(graph.problem.fixed_poses)).tolist()
+    fixed_l = np.flatnonzero(np.asarray(graph.problem.fixed_points)).tolist()
+    for i in fixed_p:
+        gauge.add(gtsam.PriorFactorPose2(pid[i], gtsam.Pose2(*poses[i]),
+                                         gtsam.noiseModel.Isotropic.Sigma(3, gauge_sigma)))
+    for i in fixed_l:
+        gauge.add(gtsam.PriorFactorPoint2(lid[i], points[i],
+                                          gtsam.noiseModel.Isotropic.Sigma(2, gauge_sigma)))
+    return fg, gauge, initial
+
+
+def _xy_error(z):
+    def error(this, v, H):
+        kp, kl = this.keys()
+        p, l = v.atPose2(kp), v.atPoint2(kl)
+        if H is None:
+            return p.transformTo(l) - z
+        H1 = np.zeros((2, 3), order="F")
+        H2 = np.zeros((2, 2), order="F")
+        e = p.transformTo(l, H1, H2) - z
+        H[0], H[1] = H1, H2
+        return e
+    return error
+
+
+def from_gtsam(graph: G2oGraph, result) -> Values:
+    """jaxsam :class:`Values` (pose and point order of ``graph``) from GTSAM ``Values``."""
+    poses = np.array([[p.x(), p.y(), p.theta()] for p in
+                      (result.atPose2(k) for k in graph.pose_ids.tolist())]).reshape(-1, 3)
+    points = np.array([result.atPoint2(k) for k in graph.point_ids.tolist()]).reshape(-1, 2)
+    return Values(poses, points)
+
+
+def gtsam_error_from_g2o(e):
+    """GTSAM's Pose2 error ``Logmap(T)`` from g2o's ``t2v(T) = [t, theta]`` ``(..., 3)``.
+
+    ``Logmap = [V(theta)^-1 t, theta]`` with ``V^-1 = (theta/2) [[cot(theta/2), 1],
+    [-1, cot(theta/2)]]`` (NumPy; used to evaluate GTSAM's cost with jaxsam's errors).
+    """
+    e = np.asarray(e, dtype=np.float64)
+    th = e[..., 2]
+    h = 0.5 * th
+    small = np.abs(th) < 1e-8
+    a = np.where(small, 1.0 - th ** 2 / 12.0, h / np.tan(np.where(small, 1.0, h)))
+    x, y = e[..., 0], e[..., 1]
+    return np.stack([a * x + h * y, -h * x + a * y, th], -1)

@@ -17,6 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
              "two-vehicle C-SAM demo: each vehicle's map and the joint map (paper Fig. 5, 7, 8)"),
     "solve": ("jaxsam.experiments.solve",
               "solve a g2o file (or a batch of same-structure files in one vmapped call)"),
+    "mrclam": ("jaxsam.experiments.mrclam", "MR.CLAM real data: C-SAM of five robots vs dead reckoning, own SAM, EKF SLAM"),
 }
 
 

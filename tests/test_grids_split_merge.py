@@ -8,6 +8,11 @@ from jaxsam.grids import SplitMergeConfig, split_and_merge, split_and_merge_batc
 
 sm = jax.jit(split_and_merge)
 sm_batch = jax.jit(split_and_merge_batch)
+INF = float("inf")
+
+
+def Cfg(split_tol=0.03, merge_tol=0.03, max_gap=INF, max_length=INF, max_segments=48):
+    return SplitMergeConfig(split_tol, merge_tol, max_gap, max_length, max_segments)
 
 
 # ----------------------------------------------------------------------- NumPy reference
@@ -27,7 +32,7 @@ def _tls(q):
     return c, d, np.abs((q - c) @ normal)
 
 
-def ref_split_merge(P, valid, split_tol, merge_tol, max_gap=np.inf):
+def ref_split_merge(P, valid, split_tol, merge_tol, max_gap=np.inf, max_length=np.inf):
     """Recursive split (chord test), then greedy left-to-right merge; returns
     [(orig_start, orig_end)] of the non-gap segments."""
     keep = np.flatnonzero(valid & np.all(np.isfinite(P), axis=1))
@@ -45,6 +50,11 @@ def ref_split_merge(P, valid, split_tol, merge_tol, max_gap=np.inf):
                 split(s, s + 1 + j)
                 split(s + 1 + j, e)
                 return
+            if np.hypot(*(q[e] - q[s])) > max_length:
+                m = (s + e) // 2
+                split(s, m)
+                split(m, e)
+                return
         segs.append((s, e, False))
 
     bounds = [0] + [i for i in range(1, n) if np.hypot(*(q[i] - q[i - 1])) > max_gap] + [n]
@@ -57,7 +67,7 @@ def ref_split_merge(P, valid, split_tol, merge_tol, max_gap=np.inf):
     out = []
     cur = segs[0]
     for nxt in segs[1:]:
-        if not cur[2] and not nxt[2]:
+        if not cur[2] and not nxt[2] and np.hypot(*(q[nxt[1]] - q[cur[0]])) <= max_length:
             _, _, dist = _tls(q[cur[0]:nxt[1] + 1])
             if dist.max() <= merge_tol:
                 cur = (cur[0], nxt[1], False)
@@ -99,7 +109,7 @@ POLYS = {
 def test_noise_free_polyline_breaks_at_corners(name):
     verts, counts = POLYS[name]
     pts, corners = polyline(verts, counts)
-    seg = sm(pts, None, SplitMergeConfig(split_tol=0.02, merge_tol=0.02))
+    seg = sm(pts, None, Cfg(split_tol=0.02, merge_tol=0.02))
     got = jax_segments(seg)
     want = list(zip(corners[:-1], corners[1:]))
     assert got == want
@@ -117,7 +127,7 @@ def test_noise_free_polyline_breaks_at_corners(name):
 def test_collinear_run_is_one_segment():
     # Three collinear edges with different point spacing, then a corner.
     pts, _ = polyline([(0, 0), (1, 0.1), (2.5, 0.25), (3, 0.3), (3.2, 1.0)], [10, 30, 7, 9])
-    got = jax_segments(sm(pts, None, SplitMergeConfig(split_tol=0.01, merge_tol=0.01)))
+    got = jax_segments(sm(pts, None, Cfg(split_tol=0.01, merge_tol=0.01)))
     assert got == [(0, 47), (47, 56)]
 
 
@@ -128,7 +138,7 @@ def test_noisy_scans_match_numpy_reference(seed):
     pts, corners = polyline(*POLYS[name])
     pts = pts + rng.normal(0, 0.004, pts.shape)
     valid = rng.random(len(pts)) > 0.1
-    cfg = SplitMergeConfig(split_tol=0.015, merge_tol=0.03 if seed % 2 else 0.015)
+    cfg = Cfg(split_tol=0.015, merge_tol=0.03 if seed % 2 else 0.015)
     seg = sm(pts, valid, cfg)
     assert jax_segments(seg) == ref_split_merge(pts, valid, 0.015, float(cfg.merge_tol))
     # Statistics of each segment against an SVD line fit of its valid points.
@@ -147,8 +157,8 @@ def test_noise_over_splits_then_merge_rejoins():
     rng = np.random.default_rng(3)
     u = np.linspace(-3, 3, 181)
     pts = np.stack([u, 0.2 * u + rng.normal(0, 0.01, u.shape)], -1)
-    split_only = sm(pts, None, SplitMergeConfig(split_tol=0.025, merge_tol=1e-9))
-    merged = sm(pts, None, SplitMergeConfig(split_tol=0.025, merge_tol=0.05))
+    split_only = sm(pts, None, Cfg(split_tol=0.025, merge_tol=1e-9))
+    merged = sm(pts, None, Cfg(split_tol=0.025, merge_tol=0.05))
     assert int(split_only.valid.sum()) > 3
     assert jax_segments(merged) == [(0, 180)]
     assert jax_segments(split_only) == ref_split_merge(pts, np.ones(181, bool), 0.025, 1e-9)
@@ -160,17 +170,17 @@ def test_max_gap_separates_and_matches_reference():
     pts, _ = polyline([(-2, 0), (-0.5, 0)], [20])
     pts2, _ = polyline([(0.5, 0), (2, 0)], [20])
     P = np.concatenate([pts, pts2])
-    cfg = SplitMergeConfig(split_tol=0.02, merge_tol=0.02, max_gap=0.5)
+    cfg = Cfg(split_tol=0.02, merge_tol=0.02, max_gap=0.5)
     got = jax_segments(sm(P, None, cfg))
     assert got == [(0, 20), (21, 41)]
     assert got == ref_split_merge(P, np.ones(len(P), bool), 0.02, 0.02, max_gap=0.5)
     # Without the gap rule the jump is a 2-point segment (here collinear: merged into one).
-    assert jax_segments(sm(P, None, SplitMergeConfig(0.02, 0.02))) == [(0, 41)]
+    assert jax_segments(sm(P, None, Cfg(0.02, 0.02))) == [(0, 41)]
 
 
 def test_point_segment_labels():
     pts, corners = polyline(*POLYS["curb"])
-    seg = sm(pts, None, SplitMergeConfig(0.02, 0.02))
+    seg = sm(pts, None, Cfg(0.02, 0.02))
     ps, alt = np.asarray(seg.point_segment), np.asarray(seg.point_segment_alt)
     want = np.searchsorted(np.asarray(corners[1:-1]), np.arange(len(pts)), side="right")
     np.testing.assert_array_equal(ps[:-1], want[:-1])
@@ -204,7 +214,7 @@ def test_malformed_scans_do_not_crash(case):
     else:  # max-range returns masked out, on both sides of the corner
         valid[::3] = False
         n_seg = 2
-    seg = sm(pts, valid, SplitMergeConfig(0.02, 0.02))
+    seg = sm(pts, valid, Cfg(0.02, 0.02))
     assert int(seg.valid.sum()) == n_seg
     assert int(seg.n_valid) == int((valid & np.isfinite(pts).all(1)).sum())
     assert not bool(seg.truncated)
@@ -217,7 +227,7 @@ def test_malformed_scans_do_not_crash(case):
 
 def test_truncation_flagged():
     pts, _ = polyline([(i * 0.5, 0.5 * (i % 2)) for i in range(12)], [5] * 11)
-    seg = sm(pts, None, SplitMergeConfig(0.02, 0.02, max_segments=4))
+    seg = sm(pts, None, Cfg(0.02, 0.02, max_segments=4))
     assert bool(seg.truncated) and int(seg.valid.sum()) == 4
     assert np.all(np.asarray(seg.point_segment)[25:] == -1)
 
@@ -230,7 +240,7 @@ def test_batch_equals_single_and_bad_shapes():
         scans.append(pts[:41] + rng.normal(0, 0.003, (41, 2)))
     P = np.stack(scans)
     valid = rng.random(P.shape[:2]) > 0.05
-    cfg = SplitMergeConfig(0.02, 0.02)
+    cfg = Cfg(0.02, 0.02)
     batch = sm_batch(P, valid, cfg)
     for b in range(len(P)):
         single = sm(P[b], valid[b], cfg)
@@ -242,3 +252,17 @@ def test_batch_equals_single_and_bad_shapes():
         split_and_merge(np.zeros((10, 2)), np.ones(9, bool))
     with pytest.raises(ValueError, match="split_tol"):
         SplitMergeConfig(split_tol=-1.0)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_max_length_splits_long_lines_like_reference(seed):
+    rng = np.random.default_rng(10 + seed)
+    name = sorted(POLYS)[seed]
+    pts, _ = polyline(*POLYS[name])
+    pts = pts + rng.normal(0, 0.003, pts.shape)
+    valid = rng.random(len(pts)) > 0.05
+    seg = sm(pts, valid, Cfg(0.02, 0.02, max_length=0.7))
+    got = jax_segments(seg)
+    assert got == ref_split_merge(pts, valid, 0.02, 0.02, max_length=0.7)
+    chords = np.hypot(*(pts[[e for _, e in got]] - pts[[s for s, _ in got]]).T)
+    assert np.all(chords <= 0.7 + 1e-12) and len(got) > len(POLYS[name][1])

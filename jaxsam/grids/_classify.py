@@ -10,7 +10,9 @@ A segment of a scan's cross-section (lateral, height) is
   bump);
 - **rough** when it is moderately steep (``slope >= rough_slope``), steep but short, or
   its points spread about the line (``roughness >= max_roughness``, Andersen et al. 2006;
-  only for segments of at least ``min_rough_points`` points);
+  only for segments of at least ``min_rough_points`` points; keep segments short with
+  ``SplitMergeConfig.max_length`` so that the smooth curvature of an undulating road does
+  not count as roughness);
 - **traversable** otherwise.
 
 Cost in ``[0, 1]``: obstacle 1; otherwise ``min(1, 0.5 slope / max_slope + 0.5 roughness /
@@ -71,12 +73,13 @@ def classify_segments(seg: Segments, config: TraversabilityConfig = Traversabili
     steep = seg.slope >= config.max_slope
     tall = seg.height_change >= config.step_height
     obstacle = steep & tall
-    spread = (seg.roughness >= config.max_roughness) & (seg.n_points >= config.min_rough_points)
+    r = seg.roughness
+    spread = (r >= config.max_roughness) & (seg.n_points >= config.min_rough_points)
     rough = ~obstacle & ((seg.slope >= config.rough_slope) | spread)
     cls = jnp.where(obstacle, OBSTACLE, jnp.where(rough, ROUGH, TRAVERSABLE))
     cls = jnp.where(seg.valid, cls, UNKNOWN)
     rough_term = jnp.where(seg.n_points >= config.min_rough_points,
-                           seg.roughness / config.max_roughness, 0.0)
+                           r / config.max_roughness, 0.0)
     cost = jnp.minimum(1.0, 0.5 * seg.slope / config.max_slope + 0.5 * rough_term)
     cost = jnp.where(obstacle, 1.0, cost)
     return cls, jnp.where(seg.valid, cost, 0.0)

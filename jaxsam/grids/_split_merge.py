@@ -10,8 +10,12 @@ between a set's end points, the iterative-end-point-fit form, which finds corner
    ``[p, e]`` (the split point ends one segment and starts the next). All sets split in
    parallel until none splits: the same segmentation as the recursive algorithm.
    Optionally, consecutive points farther apart than ``max_gap`` start new sets first.
+   A set whose chord is longer than ``max_length`` and that passes the distance test is
+   split at its middle point instead (our addition: short segments keep the smooth
+   curvature of an undulating road out of their roughness; ``inf`` disables it).
 3. **Merge**: left to right, two neighbouring segments are joined when all points of the
-   union lie within ``merge_tol`` of the union's total-least-squares line.
+   union lie within ``merge_tol`` of the union's total-least-squares line (and the union's
+   chord is at most ``max_length``).
 4. Each segment gets its total-least-squares line, **slope** (angle of the line to the
    first axis, in ``[0, pi/2]``), **roughness** (RMS distance of its points about the
    line, m; Andersen et al. 2006 use the variance), height change and length.
@@ -45,16 +49,18 @@ class SplitMergeConfig(eqx.Module):
             their points (m).
         max_gap: consecutive points farther apart than this are never in one segment (m);
             ``inf`` (default) disables the gap rule, so a jump becomes a 2-point segment.
+        max_length: longest chord of a segment (m); ``inf`` gives plain split-and-merge.
         max_segments: static size of the per-scan segment arrays.
     """
 
     split_tol: float = 0.03
     merge_tol: float = 0.03
     max_gap: float = float("inf")
+    max_length: float = 1.0
     max_segments: int = eqx.field(static=True, default=48)
 
     def __check_init__(self):
-        for name in ("split_tol", "merge_tol", "max_gap"):
+        for name in ("split_tol", "merge_tol", "max_gap", "max_length"):
             v = getattr(self, name)
             if not isinstance(v, jax.core.Tracer) and not float(v) > 0:
                 raise ValueError(f"SplitMergeConfig.{name} must be > 0 m, got {v}")
@@ -201,6 +207,12 @@ def split_and_merge(points: Float[Array, "N 2"], valid: Bool[Array, "N"] | None 
         first = jax.ops.segment_min(jnp.where(cand, idx, N), seg, num_segments=N,
                                     indices_are_sorted=True)
         new = cand & (idx == first[seg])
+        # Too long and straight: split at the middle point.
+        has_new = jax.ops.segment_max(new.astype(jnp.int32), seg, num_segments=N,
+                                      indices_are_sorted=True)[seg] > 0
+        chord = jnp.sqrt(jnp.sum((pb - pa) ** 2, axis=-1) + 1e-300)
+        mid = (prev_b + next_b) // 2
+        new = new | (interior & ~has_new & (chord > config.max_length) & (idx == mid))
         return brk | new, jnp.any(new), it + 1
 
     is_break, _, _ = jax.lax.while_loop(lambda s: s[1] & (s[2] < N), split_step,
@@ -235,7 +247,8 @@ def split_and_merge(points: Float[Array, "N 2"], valid: Bool[Array, "N"] | None 
         in_union = (idx >= s) & (idx <= e)
         worst = jnp.max(jnp.where(in_union, dist, 0.0))
         no_gap = ~gap_after[s] & ~gap_after[b] & ~gap_before[b]
-        merge = interior & no_gap & (worst <= config.merge_tol)
+        short = jnp.sum((p[e] - p[s]) ** 2) <= config.max_length ** 2
+        merge = interior & no_gap & short & (worst <= config.merge_tol)
         return jnp.where(merge, s, b), merge
 
     _, merged = jax.lax.scan(merge_step, blist[0], jnp.arange(1, K))

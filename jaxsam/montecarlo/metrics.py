@@ -1,0 +1,112 @@
+"""Consistency and accuracy metrics: NEES, ANEES with chi-square bounds, NIS, ATE, RPE.
+
+NEES of an estimate ``xhat`` with covariance ``P`` of the true ``x``:
+``e^T P^-1 e`` with ``e = x - xhat`` (heading difference wrapped): 3 dof for a pose
+``[x, y, psi]``, 2 for a landmark. ANEES = mean over ``N`` runs at one time step; for a
+consistent estimator it lies inside :func:`jaxsam.montecarlo.chi2.anees_bounds` with
+probability 0.95 (Bar-Shalom et al. 2001; Bailey et al. 2006). NIS = ``nu^T S^-1 nu``
+of a filter's innovations (dof = 2 x observations used).
+
+ATE: root mean square of the position error over the evaluated steps (no alignment: every
+estimator knows the first pose). RPE: root mean square of the error of consecutive-pose
+increments, translation (m) and rotation (rad).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..geometry import between, wrap_angle
+from .chi2 import anees_bounds
+
+__all__ = ["pose_error", "pose_nees", "point_nees", "ate", "rpe", "anees", "fraction_inside",
+           "consistency_summary"]
+
+
+def pose_error(truth, est):
+    """``truth - est`` with the heading wrapped; ``(..., 3)``."""
+    e = truth - est
+    return e.at[..., 2].set(wrap_angle(e[..., 2]))
+
+
+def _nees(e, P):
+    c = jax.scipy.linalg.cho_factor(P, lower=True)
+    return e @ jax.scipy.linalg.cho_solve(c, e)
+
+
+def pose_nees(truth, est, cov):
+    """Pose NEES (3 dof), any leading axes."""
+    e = pose_error(truth, est)
+    f = _nees
+    for _ in range(e.ndim - 1):
+        f = jax.vmap(f)
+    return f(e, cov)
+
+
+def point_nees(truth, est, cov, valid=None):
+    """Landmark NEES (2 dof each) ``(..., M)``; NaN where ``valid`` is False."""
+    e = truth - est
+    if valid is not None:
+        cov = jnp.where(valid[..., None, None], cov, jnp.eye(2))
+    f = _nees
+    for _ in range(e.ndim - 1):
+        f = jax.vmap(f)
+    n = f(e, cov)
+    return n if valid is None else jnp.where(valid, n, jnp.nan)
+
+
+def ate(truth, est):
+    """Root mean square position error (m) over the leading axis of ``(T, 3)`` poses."""
+    d = truth[..., :2] - est[..., :2]
+    return jnp.sqrt(jnp.mean(jnp.sum(d * d, -1), -1))
+
+
+def rpe(truth, est):
+    """``(translation RMS (m), rotation RMS (rad))`` of consecutive increments of ``(T, 3)``."""
+    dt = between(truth[:-1], truth[1:])
+    de = between(est[:-1], est[1:])
+    e = pose_error(dt, de)
+    return jnp.sqrt(jnp.mean(jnp.sum(e[:, :2] ** 2, -1))), jnp.sqrt(jnp.mean(e[:, 2] ** 2))
+
+
+def anees(nees):
+    """ANEES per step: mean over runs (axis 0), ignoring NaN; numpy."""
+    with np.errstate(invalid="ignore"):
+        return np.nanmean(np.asarray(nees), axis=0)
+
+
+def fraction_inside(values, lower, upper):
+    """Fraction of the finite ``values`` inside ``[lower, upper]`` (numpy arrays broadcast)."""
+    v = np.asarray(values, float)
+    ok = np.isfinite(v)
+    lo, hi = np.broadcast_to(lower, v.shape), np.broadcast_to(upper, v.shape)
+    inside = (v >= lo) & (v <= hi) & ok
+    return float(inside.sum() / max(ok.sum(), 1))
+
+
+def consistency_summary(nees_pose, nees_landmarks=None, level: float = 0.95) -> dict:
+    """ANEES curves, bounds and the fraction of steps inside for ``(N, T)`` pose NEES and
+    optional ``(N, T, M)`` landmark NEES (NaN = not yet mapped). Numpy, outside jit.
+
+    Landmark ANEES at a step is the mean over runs for each landmark, then over the mapped
+    landmarks; compared with the 2-dof bounds for ``N`` runs (per landmark).
+    """
+    nees_pose = np.asarray(nees_pose)
+    N = nees_pose.shape[0]
+    lo, hi = anees_bounds(N, 3, level)
+    a = anees(nees_pose)
+    out = dict(num_runs=N, anees_pose=a, bounds_pose=(lo, hi),
+               anees_pose_final=float(a[-1]), fraction_of_steps_inside_bounds=fraction_inside(a, lo, hi),
+               fraction_of_steps_above_upper=float(np.mean(a > hi)))
+    if nees_landmarks is not None:
+        nl = np.asarray(nees_landmarks)
+        l_lo, l_hi = anees_bounds(N, 2, level)
+        per = anees(nl)                                     # (T, M)
+        with np.errstate(invalid="ignore"):
+            al = np.nanmean(per, axis=-1)                   # (T,)
+        out.update(anees_landmarks=al, bounds_landmarks=(l_lo, l_hi),
+                   anees_landmarks_final=float(al[-1]),
+                   fraction_landmark_steps_inside=fraction_inside(per, l_lo, l_hi))
+    return out

@@ -19,7 +19,7 @@ def wrap_angle(a):
     """Wrap angles (rad) to ``(-pi, pi]``; differentiable with derivative 1 everywhere."""
     w = jnp.remainder(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
     # remainder maps +pi to -pi; keep +pi so the interval is (-pi, pi].
-    return jnp.where(w == -jnp.pi, jnp.pi, w)
+    return jnp.where(w == -jnp.pi, w + 2.0 * jnp.pi, w)
 
 
 def rotation(a):

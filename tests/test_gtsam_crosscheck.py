@@ -3,8 +3,10 @@
 GTSAM's Pose2 factors use ``Logmap(z^-1 x_i^-1 x_j)``, g2o (and jaxsam) ``t2v(z^-1 x_i^-1 x_j)``:
 the two costs share their zero set but differ slightly at a noisy optimum. The fair
 comparison used here: each cost function is evaluated at *both* optima; each solver must be
-at (or within 1e-6 relative of) the minimum of its own cost, the two optima must give the
-same value of either cost to 1e-6 relative, and the optimum poses must agree to 1e-4.
+at the minimum of its own cost, the two optima must give the same value of either cost to
+1e-6 relative, and the optimum poses must agree to 1e-4. Then GTSAM is run on g2o's exact
+cost (``to_gtsam(..., se2="g2o")``: t2v ``CustomFactor`` s), where its optimum must equal
+jaxsam's to 1e-9 relative in cost and 1e-6 in the poses.
 For landmarks (EDGE_SE2_XY) GTSAM gets a ``CustomFactor`` with g2o's exact Cartesian error
 ``x^-1 l - z`` (GTSAM's BearingRange factor is a different cost).
 """
@@ -125,6 +127,14 @@ def test_optimum_matches_gtsam(landmarks):
     assert np.max(np.abs(dp)) < 1e-4
     if landmarks:
         assert np.max(np.abs(xj.points - xg.points)) < 1e-4
+    # GTSAM on g2o's exact cost (t2v CustomFactors): the same optimum, to round-off
+    fe, gauge_e, init_e = to_gtsam(g, se2="g2o")
+    assert 2 * fe.error(init_e) == pytest.approx(g2o_chi2(g), rel=1e-12)
+    xe = from_gtsam(g, _gtsam_solve(fe, gauge_e, init_e))
+    assert g2o_chi2(g, xe) == pytest.approx(g2o_at_j, rel=1e-9)
+    de = xj.poses - xe.poses
+    de[:, 2] = np.angle(np.exp(1j * de[:, 2]))
+    assert np.max(np.abs(de)) < 1e-6
     # the fixed vertex stayed put in both
     np.testing.assert_allclose(xg.poses[0], np.asarray(g.values.poses[0]), atol=1e-9)
     np.testing.assert_allclose(xj.poses[0], np.asarray(g.values.poses[0]), rtol=0, atol=1e-12)

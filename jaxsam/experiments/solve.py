@@ -61,11 +61,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Gauss-Newton or Levenberg-Marquardt (default lm)")
     parser.add_argument("--max-iters", type=int, default=100,
                         help="maximum iterations (linear solves), default 100")
-    parser.add_argument("--linear-solver", default="auto",
+    parser.add_argument("--linear-solver", default="auto", choices=("auto", "dense", "chain"),
                         help="linear solver of the step: 'dense' (Cholesky of the n x n normal "
-                        "matrix) or, where jaxsam.horizontal.structured provides one, "
-                        "'structured'; 'auto' (default) picks dense for small problems "
-                        "(n <= %d variables) and structured above when available" % _DENSE_MAX)
+                        "matrix, for small problems), 'chain' (block-tridiagonal odometry chain "
+                        "+ dense Schur complement of the border: landmarks and loop-closure "
+                        "poses); 'auto' (default): dense up to %d variables, chain above" % _DENSE_MAX)
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
                         help="edges to vertex ids no VERTEX line defines: an error (default), or "
                         "create the vertices, initialised along the EDGE_SE2 spanning tree "
@@ -78,41 +78,44 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 _DENSE_MAX = 3000
 
 
-def _structured_solver():
-    """The structured linear solver class of ``jaxsam.horizontal.structured``, if it exists."""
+def _chain_schur():
+    """``jaxsam.horizontal.structured.ChainSchur`` if this version has it, else ``None``."""
     try:
-        from ..horizontal import structured
+        from ..horizontal.structured import ChainSchur
     except ImportError:
         return None
-    for name in getattr(structured, "__all__", dir(structured)):
-        obj = getattr(structured, name, None)
-        if isinstance(obj, type) and hasattr(obj, "build") and hasattr(obj, "solve") \
-                and name.lower().startswith(("structured", "block", "schur", "sparse")):
-            return obj
-    return None
+    return ChainSchur
 
 
-def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", num_variables=0):
+def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None):
     """The nonlinear solver object for ``method`` with the chosen linear solver.
 
-    ``linear_solver``: ``"dense"``, ``"structured"``, ``"auto"`` or a linear-solver object.
+    Args:
+        linear_solver: ``"dense"`` (``DenseCholesky``), ``"chain"`` (``ChainSchur``,
+            block-tridiagonal odometry chain + dense Schur complement of the border; built
+            from ``problem``), ``"auto"`` (chain above 3000 variables when available, else
+            dense), or a linear-solver object.
+        problem: the problem (needed for ``"chain"`` and ``"auto"``).
     """
     from ..horizontal import DenseCholesky, GaussNewton, LevenbergMarquardt
 
     if isinstance(linear_solver, str):
-        name = linear_solver
-        cls = _structured_solver()
+        name = "chain" if linear_solver == "structured" else linear_solver
+        cls = _chain_schur()
         if name == "auto":
-            name = "structured" if (cls is not None and num_variables > _DENSE_MAX) else "dense"
+            n = 0 if problem is None else problem.num_variables
+            name = "chain" if (cls is not None and n > _DENSE_MAX) else "dense"
         if name == "dense":
             ls = DenseCholesky()
-        elif name == "structured":
+        elif name == "chain":
             if cls is None:
-                raise ValueError("--linear-solver structured: jaxsam.horizontal.structured "
-                                 "provides no structured linear solver in this version")
-            ls = cls()
+                raise ValueError("--linear-solver chain: jaxsam.horizontal.structured.ChainSchur "
+                                 "is not available in this version")
+            if problem is None:
+                raise ValueError("make_solver: the chain linear solver needs the problem")
+            ls = cls(problem)
         else:
-            raise ValueError(f"unknown linear solver {linear_solver!r} (dense, structured, auto)")
+            raise ValueError(f"unknown linear solver {linear_solver!r} (dense, chain, auto)")
     else:
         ls = linear_solver
     if max_iters < 1:
@@ -124,8 +127,11 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
     raise ValueError(f"unknown method {method!r} (gn or lm)")
 
 
-def _timed_compiled(fn, *args):
-    """AOT-compile ``fn(*args)``; run once (warm-up), then time a second call."""
+def _timed_compiled(fn, *args, repeat: int = 1):
+    """AOT-compile ``fn(*args)``; run once (warm-up), then time a second call.
+
+    With ``repeat > 1`` the fastest of that many timed calls is returned (noisy machines).
+    """
     import equinox as eqx
     import jax
 
@@ -134,9 +140,12 @@ def _timed_compiled(fn, *args):
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(compiled(*args))  # warm-up
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(compiled(*args))
-    return out, compile_s, time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(max(1, int(repeat))):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return out, compile_s, best
 
 
 def _result(sol, i=None) -> dict:
@@ -241,7 +250,7 @@ def run(args) -> int:
                                  "overwrite each other")
             graphs = [_read(p, args.missing_vertices) for p in args.batch]
             solver = make_solver(args.method, args.max_iters, args.linear_solver,
-                                 graphs[0].problem.num_variables)
+                                 graphs[0].problem)
             print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
                   f"{graphs[0].num_points} points each; method {args.method}", file=sys.stderr)
             sol, compile_s, solve_s = solve_graphs(graphs, solver)
@@ -265,8 +274,7 @@ def run(args) -> int:
             if args.out_dir:
                 raise ValueError("--out-dir is for --batch; use -o OUT.g2o for one file")
             g = _read(args.input, args.missing_vertices)
-            solver = make_solver(args.method, args.max_iters, args.linear_solver,
-                                 g.problem.num_variables)
+            solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem)
             print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
                   f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
                   file=sys.stderr)

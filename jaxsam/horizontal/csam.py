@@ -70,8 +70,12 @@ class CsamProblem(NamedTuple):
 
 def dead_reckoning(controls, dt, x0=None):
     """Integrate controls ``(T-1, 3)`` with eq. 4 from ``x0`` (default identity): ``(T, 3)``."""
-    x0 = jnp.zeros(3) if x0 is None else x0
+    x0 = jnp.zeros(3) if x0 is None else jnp.asarray(x0, dtype=jnp.float64)
+    return _dead_reckoning(jnp.asarray(controls), jnp.asarray(dt, dtype=jnp.float64), x0)
 
+
+@jax.jit
+def _dead_reckoning(controls, dt, x0):
     def step(x, u):
         xn = predict(x, u, dt)
         return xn, xn

@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import between, compose, wrap_angle
+from ..geometry import between
 from . import observation as obs
 from .motion import motion_edge
 from .noise import sqrt_information_from_covariance, sqrt_information_from_information
@@ -236,6 +236,16 @@ def _sqrt_info(name, k, d, sqrt_info=None, information=None, covariance=None):
     return sqrt_information_from_covariance(m)
 
 
+_motion_edges = jax.jit(jax.vmap(motion_edge))
+
+
+@jax.jit
+def _range_bearing_edges(r, b, sigma_r, sigma_beta):
+    z = obs.cartesian_observation(r, b)
+    W = sqrt_information_from_covariance(obs.observation_covariance(r, b, sigma_r, sigma_beta))
+    return z, W
+
+
 def _group(kind, name, indices, z, W, weight=None, robust=None):
     k = z.shape[0]
     w = jnp.ones((k,)) if weight is None else jnp.asarray(weight, dtype=jnp.float64)
@@ -282,7 +292,7 @@ def motion_factors(i, j, controls, dt, sigmas, *, weight=None, robust=None):
     sig = jnp.broadcast_to(jnp.asarray(sig, dtype=jnp.float64), (k, 3))
     dtv = jnp.broadcast_to(jnp.asarray(dt, dtype=jnp.float64), (k,))
     _check_positive("motion_factors dt", dt)
-    z, W = jax.vmap(motion_edge)(controls, dtv, sig)
+    z, W = _motion_edges(controls, dtv, sig)
     idx = (_as_index("motion_factors i", i, k), _as_index("motion_factors j", j, k))
     return _group("between", "motion_factors", idx, z, W, weight, robust)
 
@@ -305,9 +315,8 @@ def _range_bearing_zw(name, ranges, bearings, sigma_r, sigma_beta):
         raise ValueError(f"{name}: negative range")
     _check_positive(f"{name} sigma_r", sigma_r)
     _check_positive(f"{name} sigma_beta", sigma_beta)
-    z = obs.cartesian_observation(r, b)
-    W = sqrt_information_from_covariance(obs.observation_covariance(r, b, sigma_r, sigma_beta))
-    return z, W
+    return _range_bearing_edges(r, b, jnp.asarray(sigma_r, dtype=jnp.float64),
+                                jnp.asarray(sigma_beta, dtype=jnp.float64))
 
 
 def range_bearing_factors(pose, point, ranges, bearings, sigma_r, sigma_beta, *, weight=None, robust=None):

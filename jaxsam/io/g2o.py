@@ -516,14 +516,18 @@ def write_g2o(path, graph: G2oGraph, values: Values | None = None) -> None:
 
 # --- GTSAM bridge (cross-checks and benchmarks; gtsam is an optional dependency) ---------
 
-def to_gtsam(graph: G2oGraph, values: Values | None = None, *, gauge_sigma: float = 1e-6):
+def to_gtsam(graph: G2oGraph, values: Values | None = None, *, gauge_sigma: float = 1e-6,
+             se2: str = "native"):
     """The same problem as a GTSAM factor graph, keys = g2o vertex ids.
 
-    - ``EDGE_SE2`` -> ``BetweenFactorPose2``, ``EDGE_PRIOR_SE2`` -> ``PriorFactorPose2``,
-      noise ``Gaussian.Information(Omega)``. GTSAM's error is ``Logmap(z^-1 x_i^-1 x_j)``
-      (``Logmap(z^-1 x)`` for priors), g2o's ``t2v(...)``: the same zero set, and equal up to
-      the translation being multiplied by ``V(theta_e)^-1`` (:func:`gtsam_error_from_g2o`),
-      so the costs differ slightly away from a zero-residual fit.
+    - ``EDGE_SE2`` / ``EDGE_PRIOR_SE2`` with ``se2="native"``: ``BetweenFactorPose2`` /
+      ``PriorFactorPose2``, noise ``Gaussian.Information(Omega)``. GTSAM's error is
+      ``Logmap(z^-1 x_i^-1 x_j)`` (``Logmap(z^-1 x)`` for priors), g2o's ``t2v(...)``: the
+      same zero set, equal up to the translation being multiplied by ``V(theta_e)^-1``
+      (:func:`gtsam_error_from_g2o`), so the costs differ slightly away from a
+      zero-residual fit. With ``se2="g2o"``: ``CustomFactor`` s with g2o's exact ``t2v``
+      error (Jacobians from GTSAM's ``between`` chain rule; Python callbacks, slow): GTSAM
+      then minimises exactly g2o's cost.
     - ``EDGE_SE2_XY`` -> ``CustomFactor`` with g2o's exact error ``x_i^-1 l_j - z``
       (Python callback: slow, but the same cost function).
     - fixed vertices (FIX, gauge) -> priors with standard deviation ``gauge_sigma``, in a
@@ -552,12 +556,20 @@ def to_gtsam(graph: G2oGraph, values: Values | None = None, *, gauge_sigma: floa
         info = np.einsum("kji,kjl->kil", W, W)
         idx = [np.asarray(a).tolist() for a in g.indices]
         keep = np.asarray(g.weight) > 0
+        if se2 not in ("native", "g2o"):
+            raise ValueError(f"to_gtsam: se2 must be 'native' or 'g2o', got {se2!r}")
         for n in np.flatnonzero(keep).tolist():
-            if g.kind == "between":
+            if g.kind == "between" and se2 == "native":
                 fg.add(gtsam.BetweenFactorPose2(pid[idx[0][n]], pid[idx[1][n]],
                                                 gtsam.Pose2(*z[n]), Gauss(info[n])))
-            elif g.kind == "prior":
+            elif g.kind == "between":
+                fg.add(gtsam.CustomFactor(Gauss(info[n]), [pid[idx[0][n]], pid[idx[1][n]]],
+                                          _se2_error(gtsam.Pose2(*z[n]))))
+            elif g.kind == "prior" and se2 == "native":
                 fg.add(gtsam.PriorFactorPose2(pid[idx[0][n]], gtsam.Pose2(*z[n]), Gauss(info[n])))
+            elif g.kind == "prior":
+                fg.add(gtsam.CustomFactor(Gauss(info[n]), [pid[idx[0][n]]],
+                                          _se2_error(gtsam.Pose2(*z[n]))))
             elif g.kind == "point":
                 fg.add(gtsam.CustomFactor(Gauss(info[n]), [pid[idx[0][n]], lid[idx[1][n]]],
                                           _xy_error(z[n].copy())))
@@ -572,6 +584,34 @@ def to_gtsam(graph: G2oGraph, values: Values | None = None, *, gauge_sigma: floa
         gauge.add(gtsam.PriorFactorPoint2(lid[i], points[i],
                                           gtsam.noiseModel.Isotropic.Sigma(2, gauge_sigma)))
     return fg, gauge, initial
+
+
+def _se2_error(z):
+    """g2o's ``t2v(z^-1 x_i^-1 x_j)`` (two keys) or ``t2v(z^-1 x)`` (one key) for CustomFactor."""
+    def error(this, v, H):
+        keys = this.keys()
+        want = H is not None
+        Hz = np.zeros((3, 3), order="F")
+        Hr = np.zeros((3, 3), order="F")
+        if len(keys) == 2:
+            xi, xj = v.atPose2(keys[0]), v.atPose2(keys[1])
+            H1 = np.zeros((3, 3), order="F")
+            H2 = np.zeros((3, 3), order="F")
+            rel = xi.between(xj, H1, H2) if want else xi.between(xj)
+        else:
+            rel = v.atPose2(keys[0])
+        T = z.between(rel, Hz, Hr) if want else z.between(rel)
+        e = np.array([T.x(), T.y(), T.theta()])
+        if want:
+            # t2v under T <- T Exp(xi): d[t, theta] = [[R_T, 0], [0, 1]] dxi
+            c, s_ = np.cos(T.theta()), np.sin(T.theta())
+            D = np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+            if len(keys) == 2:
+                H[0], H[1] = D @ Hr @ H1, D @ Hr @ H2
+            else:
+                H[0] = D @ Hr
+        return e
+    return error
 
 
 def _xy_error(z):

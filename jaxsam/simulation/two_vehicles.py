@@ -17,6 +17,7 @@ the trial key.
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -96,6 +97,7 @@ def _circuit(scenario: Scenario, vehicle: int):
     return jnp.array(pts, dtype=jnp.float64)
 
 
+@partial(jax.jit, static_argnums=2)
 def _steer(x0, waypoints, scenario: Scenario):
     """Nominal controls of a pure-pursuit waypoint loop (a ``lax.scan``)."""
     n_wp = waypoints.shape[0]
@@ -197,10 +199,18 @@ class TwoVehicleData(NamedTuple):
 def simulate(key, scenario: Scenario, layout: Layout | None = None) -> TwoVehicleData:
     """Simulate one trial (jit- and vmap-able over ``key`` once ``layout`` is made)."""
     layout = make_layout(scenario) if layout is None else layout
+    arrays = layout._replace(obs_pose=tuple(jnp.asarray(a) for a in layout.obs_pose),
+                             obs_landmark=tuple(jnp.asarray(a) for a in layout.obs_landmark),
+                             rdv_time=jnp.asarray(layout.rdv_time))
+    return _simulate(key, scenario, arrays)
+
+
+@partial(jax.jit, static_argnums=1)
+def _simulate(key, scenario: Scenario, layout: Layout) -> TwoVehicleData:
     k_motion, k_obs, k_rdv = jax.random.split(key, 3)
     sig = scenario.motion_sigmas
     T = scenario.num_steps
-    w = jax.random.normal(k_motion, (2, T - 1, 3)) * sig
+    w = jax.random.normal(k_motion, (2, T - 1, 3)) * sig[None, None, :]
     w = w.at[..., 1].set(jnp.where(layout.slip_mask > 0, jax.random.normal(k_motion, (2, T - 1)) *
                                    scenario.slip_sigma, w[..., 1]))
     true_u = layout.controls + w
@@ -227,6 +237,6 @@ def simulate(key, scenario: Scenario, layout: Layout | None = None) -> TwoVehicl
     rp, bp = range_bearing(truth[0][t], truth[1][t][:, :2])
     rq, bq = range_bearing(truth[1][t], truth[0][t][:, :2])
     kr, kb = jax.random.split(k_rdv)
-    rr = jnp.stack([rp, rq]) + scenario.sigma_r * jax.random.normal(kr, (2, t.size))
-    bb = wrap_angle(jnp.stack([bp, bq]) + scenario.sigma_beta * jax.random.normal(kb, (2, t.size)))
+    rr = jnp.stack([rp, rq]) + scenario.sigma_r * jax.random.normal(kr, (2, t.shape[0]))
+    bb = wrap_angle(jnp.stack([bp, bq]) + scenario.sigma_beta * jax.random.normal(kb, (2, t.shape[0])))
     return TwoVehicleData(layout.controls, tuple(rngs), tuple(bears), rr, bb, truth, local, x0[1])

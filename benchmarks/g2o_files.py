@@ -1,0 +1,227 @@
+"""g2o benchmark files: jaxsam against GTSAM on the same file, same start, same cost function.
+
+    python benchmarks/g2o_files.py [FILE ...] [--linear-solver dense|chain|auto]
+                                   [--max-iters N] [--json OUT.json] [--no-gtsam]
+
+Default files (from ``../shared/data`` or ``$JAXSAM_DATA``): Intel (``g2o/intel.g2o``),
+M3500 (``g2o/manhattan.g2o``, edges only: vertices initialised by composing the odometry
+along a spanning tree, the same start for both solvers) and Victoria Park
+(``victoria_park/victoriaPark-full.g2o``).
+
+For each file:
+
+- **jaxsam**: ``read_g2o``, then ``solve`` (Levenberg-Marquardt) with the chosen linear
+  solver: ``dense`` (``DenseCholesky``: an ``n x n`` Cholesky, feasible up to a few
+  thousand variables) or ``chain`` (``jaxsam.horizontal.structured.ChainSchur``:
+  block-tridiagonal odometry chain + dense Schur complement of the border); ``auto``
+  picks chain above 3000 variables when it exists. ``compile_s`` is the ahead-of-time
+  compilation; ``solve_s`` one call of the compiled solve after a warm-up call.
+- **GTSAM** (``gtsam`` PyPI wheel, single thread): ``readG2o`` (pose graphs; its factors are
+  checked against jaxsam's) or, for files with landmarks, the same graph built by
+  :func:`jaxsam.io.g2o.to_gtsam` (``EDGE_SE2_XY`` as a ``CustomFactor`` with g2o's exact
+  Cartesian error; its Python callbacks make GTSAM's time on Victoria Park pessimistic),
+  the first pose held by a tight prior (jaxsam holds it fixed), then
+  ``LevenbergMarquardtOptimizer`` with relative/absolute error tolerances 1e-10 / 1e-12 and
+  the same iteration cap. ``solve_s`` is ``optimize()`` alone.
+- ``--repeat R``: the fastest of R timed solves is reported, for both.
+- **Same cost**: GTSAM's native Pose2 factors minimise ``Logmap`` errors, not g2o's ``t2v``,
+  so its optimum is not exactly g2o's (at these noise levels ~3e-6 relative in g2o's chi2).
+  Reported: g2o's chi2 (jaxsam's cost) at GTSAM's native optimum, and GTSAM's LM run on
+  g2o's exact cost (``to_gtsam(..., se2="g2o")``, t2v ``CustomFactor`` s: Python callbacks,
+  timing not comparable) whose final chi2 must equal jaxsam's to 1e-6 relative.
+
+Figures measured on a shared 2-core CPU vary with the load; run it alone for timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+import jaxsam  # noqa: F401  (float64)
+from jaxsam.experiments.solve import _timed_compiled, make_solver
+from jaxsam.horizontal import Values, solve
+from jaxsam.io.g2o import from_gtsam, g2o_chi2, read_g2o, to_gtsam
+
+DEFAULT = {"intel": "g2o/intel.g2o", "manhattan": "g2o/manhattan.g2o",
+           "victoria": "victoria_park/victoriaPark-full.g2o"}
+
+
+def data_dir() -> Path:
+    env = os.environ.get("JAXSAM_DATA")
+    return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def run_jaxsam(g, ls_name, max_iters, repeat=1):
+    t0 = time.perf_counter()
+    solver = make_solver("lm", max_iters, ls_name, g.problem)
+    ls = solver.linear_solver
+    setup_s = time.perf_counter() - t0
+    sol, compile_s, solve_s = _timed_compiled(solve, g.problem, g.values, solver, repeat=repeat)
+    extra = {}
+    for a in ("num_chain", "num_border", "num_border_poses", "breaks"):
+        if hasattr(ls, a):
+            extra[a] = int(getattr(ls, a))
+    return sol, {"linear_solver": type(ls).__name__, "setup_s": setup_s, "compile_s": compile_s,
+                 "solve_s": solve_s, "iterations": int(sol.iterations),
+                 "status": int(sol.status), "initial_chi2": float(sol.initial_cost),
+                 "final_chi2": float(sol.cost), **extra}
+
+
+def _lm_params(max_iters):
+    import gtsam
+
+    params = gtsam.LevenbergMarquardtParams()
+    params.setRelativeErrorTol(1e-10)
+    params.setAbsoluteErrorTol(1e-12)
+    params.setMaxIterations(max_iters)
+    return params
+
+
+def run_gtsam_exact(g, max_iters):
+    """GTSAM's LM on g2o's exact cost (t2v CustomFactors): the same-cost optimum."""
+    import gtsam
+
+    fg, gauge, initial = to_gtsam(g, se2="g2o")
+    full = gtsam.NonlinearFactorGraph()
+    full.push_back(fg)
+    full.push_back(gauge)
+    opt = gtsam.LevenbergMarquardtOptimizer(full, initial, _lm_params(max_iters))
+    t0 = time.perf_counter()
+    result = opt.optimize()
+    return result, {"solve_s": time.perf_counter() - t0, "iterations": int(opt.iterations()),
+                    "final_chi2": 2 * fg.error(result)}
+
+
+def run_gtsam(g, path, max_iters, repeat=1):
+    import gtsam
+
+    t0 = time.perf_counter()
+    fg, gauge, initial = to_gtsam(g)
+    source = "to_gtsam"
+    if g.num_points == 0:  # a pose graph: GTSAM's own reader, checked against ours
+        rg, _ = gtsam.readG2o(str(path), False)
+        if rg.size() != fg.size():
+            raise RuntimeError(f"readG2o read {rg.size()} factors, jaxsam {fg.size()}")
+        fg, source = rg, "readG2o"
+    full = gtsam.NonlinearFactorGraph()
+    full.push_back(fg)
+    full.push_back(gauge)
+    build_s = time.perf_counter() - t0
+    params = _lm_params(max_iters)
+    solve_s = float("inf")
+    for _ in range(max(1, repeat)):
+        opt = gtsam.LevenbergMarquardtOptimizer(full, initial, params)
+        t0 = time.perf_counter()
+        result = opt.optimize()
+        solve_s = min(solve_s, time.perf_counter() - t0)
+    return result, fg, initial, {"graph": source, "build_s": build_s, "solve_s": solve_s,
+                                 "iterations": int(opt.iterations()),
+                                 "initial_gtsam_chi2": 2 * fg.error(initial),
+                                 "final_gtsam_chi2": 2 * fg.error(result)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("files", nargs="*", help="g2o files or names (%s); default all three"
+                   % ", ".join(DEFAULT))
+    p.add_argument("--linear-solver", default="auto", choices=("dense", "chain", "auto"))
+    p.add_argument("--max-iters", type=int, default=100)
+    p.add_argument("--json", help="write the figures as JSON here")
+    p.add_argument("--no-gtsam", action="store_true", help="jaxsam only")
+    p.add_argument("--repeat", type=int, default=1,
+                   help="timed solves per solver (the fastest is reported; default 1)")
+    args = p.parse_args(argv)
+    names = args.files or list(DEFAULT)
+    rows = []
+    for name in names:
+        path = data_dir() / DEFAULT[name] if name in DEFAULT else Path(name)
+        if not path.exists():
+            print(f"skip {name}: {path} not found (set JAXSAM_DATA)", file=sys.stderr)
+            continue
+        t0 = time.perf_counter()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            g = read_g2o(path, missing_vertices="odometry")
+        read_s = time.perf_counter() - t0
+        n_edges = sum(x.size for x in g.problem.groups)
+        print(f"== {path.name}: {g.num_poses} poses, {g.num_points} points, {n_edges} edges, "
+              f"n = {g.problem.num_variables}; read {read_s:.3f} s", flush=True)
+        sol, j = run_jaxsam(g, args.linear_solver, args.max_iters, args.repeat)
+        print(f"   jaxsam ({j['linear_solver']}): chi2 {j['initial_chi2']:.6g} -> "
+              f"{j['final_chi2']:.10g} in {j['iterations']} it, status {j['status']}, "
+              f"compile {j['compile_s']:.2f} s, solve {j['solve_s']:.3f} s", flush=True)
+        row = {"file": str(path), "name": path.name, "poses": g.num_poses, "points": g.num_points,
+               "edges": n_edges, "read_s": read_s, "jaxsam": j}
+        if not args.no_gtsam:
+            result, fg, initial, gt = run_gtsam(g, path, args.max_iters, args.repeat)
+            xg = from_gtsam(g, result)
+            xj = Values(np.asarray(sol.values.poses), np.asarray(sol.values.points))
+            gt["g2o_chi2_at_gtsam_optimum"] = g2o_chi2(g, xg)
+            gt["gtsam_chi2_at_jaxsam_optimum"] = 2 * fg.error(to_gtsam(g, xj)[2]) \
+                if g.num_points else 2 * fg.error(_poses_to_values(g, xj))
+            rel = (gt["g2o_chi2_at_gtsam_optimum"] - j["final_chi2"]) / j["final_chi2"]
+            dp = xj.poses - xg.poses
+            dp[:, 2] = np.angle(np.exp(1j * dp[:, 2]))
+            re_, ex = run_gtsam_exact(g, args.max_iters)
+            xe = from_gtsam(g, re_)
+            de = xj.poses - xe.poses
+            de[:, 2] = np.angle(np.exp(1j * de[:, 2]))
+            ex["rel_cost_diff"] = (ex["final_chi2"] - j["final_chi2"]) / j["final_chi2"]
+            ex["max_pose_diff"] = float(np.max(np.abs(de)))
+            row.update(gtsam=gt, rel_cost_diff=rel, max_pose_diff=float(np.max(np.abs(dp))),
+                       time_ratio=j["solve_s"] / gt["solve_s"], gtsam_g2o_cost=ex)
+            print(f"   GTSAM ({gt['graph']}): own chi2 {gt['initial_gtsam_chi2']:.6g} -> "
+                  f"{gt['final_gtsam_chi2']:.10g} in {gt['iterations']} it, solve "
+                  f"{gt['solve_s']:.3f} s; g2o chi2 at its optimum {gt['g2o_chi2_at_gtsam_optimum']:.10g}"
+                  f" (rel. diff {rel:+.2e}, max pose diff {row['max_pose_diff']:.2e})", flush=True)
+            print(f"   GTSAM on g2o's exact cost (t2v CustomFactors): chi2 {ex['final_chi2']:.10g} in "
+                  f"{ex['iterations']} it, {ex['solve_s']:.2f} s; rel. diff to jaxsam "
+                  f"{ex['rel_cost_diff']:+.2e}, max pose diff {ex['max_pose_diff']:.2e}", flush=True)
+        rows.append(row)
+
+    print("\n| file | poses | n | jaxsam chi2 | it | jaxsam solve s (compile s) | GTSAM: g2o chi2 at "
+          "its optimum | it | GTSAM solve s | rel. diff | time ratio jaxsam/GTSAM | "
+          "GTSAM on g2o cost: chi2 (rel. diff) |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        j = r["jaxsam"]
+        if "gtsam" in r:
+            gt = r["gtsam"]
+            ex = r["gtsam_g2o_cost"]
+            tail = (f"{gt['g2o_chi2_at_gtsam_optimum']:.10g} | {gt['iterations']} | {gt['solve_s']:.3f} | "
+                    f"{r['rel_cost_diff']:+.1e} | {r['time_ratio']:.2f} | "
+                    f"{ex['final_chi2']:.10g} ({ex['rel_cost_diff']:+.1e}) |")
+        else:
+            tail = "- | - | - | - | - | - |"
+        print(f"| {r['name']} | {r['poses']} | {r['poses'] * 3 + r['points'] * 2} | "
+              f"{j['final_chi2']:.10g} | {j['iterations']} | {j['solve_s']:.3f} ({j['compile_s']:.1f}) | "
+              + tail)
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=2) + "\n")
+    bad = [r["name"] for r in rows if "gtsam_g2o_cost" in r
+           and abs(r["gtsam_g2o_cost"]["rel_cost_diff"]) > 1e-6]
+    if bad:
+        print(f"final g2o cost differs from GTSAM's (same cost function) by more than 1e-6 "
+              f"relative on: {', '.join(bad)}")
+    return 0
+
+
+def _poses_to_values(g, x):
+    import gtsam
+
+    v = gtsam.Values()
+    for k, p in zip(g.pose_ids.tolist(), x.poses):
+        v.insert(k, gtsam.Pose2(*p))
+    return v
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

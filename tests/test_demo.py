@@ -1,0 +1,24 @@
+import json
+
+from jaxsam.cli import main
+
+
+def test_demo_cli_writes_figures_and_metrics(tmp_path):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--steps", "30", "--seed", "2"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for k in ("pose_rmse_P_alone", "pose_rmse_Q_alone", "pose_rmse_P_joint", "pose_rmse_Q_joint",
+              "landmark_rmse_joint", "final_chi2", "dof"):
+        assert k in m, k
+    # with this noise a correct solve stays at a few centimetres; a broken one would not
+    assert 0 < m["pose_rmse_P_joint"] < 0.3 and 0 < m["landmark_rmse_joint"] < 0.3
+    assert m["converged"] and m["dof"] > 0 and m["final_chi2"] < 3 * m["dof"]
+    for f in ("maps.png", "pose_errors.png"):
+        assert (out / f).stat().st_size > 10_000
+    assert not list(out.glob(".*tmp*"))  # nothing half-written left behind
+
+
+def test_cli_help_lists_commands(capsys):
+    assert main([]) == 0
+    text = capsys.readouterr().out
+    assert "demo" in text and "solve" in text

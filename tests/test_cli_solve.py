@@ -160,3 +160,24 @@ def test_help_mentions_batch_outputs(capsys):
     out = capsys.readouterr().out
     for word in ("--batch", "--out-dir", "--method", "--max-iters", "--json", "chi2"):
         assert word in out
+
+
+def test_make_solver_choices(files):
+    from jaxsam.experiments.solve import _chain_schur, make_solver
+    from jaxsam.horizontal import DenseCholesky, GaussNewton, LevenbergMarquardt
+
+    g = _read(files["a"])
+    s = make_solver("gn", 7, "auto", g.problem)
+    assert isinstance(s, GaussNewton) and s.max_iters == 7
+    assert isinstance(s.linear_solver, DenseCholesky)  # small problem: dense
+    assert isinstance(make_solver("lm", 5, "dense", g.problem), LevenbergMarquardt)
+    cls = _chain_schur()
+    if cls is None:
+        with pytest.raises(ValueError, match="not available"):
+            make_solver("lm", 5, "chain", g.problem)
+    else:
+        assert isinstance(make_solver("lm", 5, "chain", g.problem).linear_solver, cls)
+    with pytest.raises(ValueError, match="unknown method"):
+        make_solver("cg", 5, "dense", g.problem)
+    with pytest.raises(ValueError, match="max-iters"):
+        make_solver("lm", 0, "dense", g.problem)

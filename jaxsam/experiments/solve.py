@@ -65,7 +65,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="linear solver of the step: 'dense' (Cholesky of the n x n normal "
                         "matrix, for small problems), 'chain' (block-tridiagonal odometry chain "
                         "+ dense Schur complement of the border: landmarks and loop-closure "
-                        "poses); 'auto' (default): dense up to %d variables, chain above" % _DENSE_MAX)
+                        "poses); 'auto' (default): dense up to %d variables, chain above (when "
+                        "jaxsam.horizontal.structured is available)" % _DENSE_MAX)
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
                         help="edges to vertex ids no VERTEX line defines: an error (default), or "
                         "create the vertices, initialised along the EDGE_SE2 spanning tree "

@@ -181,3 +181,10 @@ def test_make_solver_choices(files):
         make_solver("cg", 5, "dense", g.problem)
     with pytest.raises(ValueError, match="max-iters"):
         make_solver("lm", 0, "dense", g.problem)
+
+
+def test_empty_file_is_an_error(tmp_path, capsys):
+    p = tmp_path / "empty.g2o"
+    p.write_text("# nothing here\n")
+    assert main(["solve", str(p)]) == 2
+    assert "nothing to solve" in capsys.readouterr().err

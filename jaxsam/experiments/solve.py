@@ -234,6 +234,8 @@ def _read(path, missing):
         g = read_g2o(path, missing_vertices=missing)
     for w in caught:
         print(f"jaxsam solve: note: {w.message}", file=sys.stderr)
+    if g.problem.num_variables == 0 or not g.problem.groups:
+        raise ValueError(f"{path}: nothing to solve (no vertices or no edges)")
     return g
 
 

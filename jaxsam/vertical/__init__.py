@@ -1,1 +1,40 @@
-"""(work in progress)"""
+"""The vertical EKF: pitch, suspension and ground from two lasers, an IMU and the wheels
+(paper section IV.B-C, MODEL.md section 2), as one ``jax.lax.scan``; and its baselines.
+
+Model and conventions: :mod:`jaxsam.vertical._model`; the filter: :mod:`._filter`;
+baselines and metrics: :mod:`._baselines`. Simulation: :mod:`jaxsam.simulation.vertical`.
+"""
+
+from ._baselines import (
+    BaselineOutput as BaselineOutput,
+    flat_ground as flat_ground,
+    grid_profile as grid_profile,
+    imu_only as imu_only,
+)
+from ._filter import (
+    FilterConfig as FilterConfig,
+    FilterInputs as FilterInputs,
+    FilterOutput as FilterOutput,
+    Flags as Flags,
+    Grid as Grid,
+    Prior as Prior,
+    config_for as config_for,
+    default_prior as default_prior,
+    innovation_nll as innovation_nll,
+    make_inputs as make_inputs,
+    vertical_filter as vertical_filter,
+)
+from ._model import (
+    NoiseParams as NoiseParams,
+    Vehicle as Vehicle,
+    group_labels as group_labels,
+    laser_vector as laser_vector,
+    measure as measure,
+    measurement_labels as measurement_labels,
+    predict_state as predict_state,
+    rear_wheel_height as rear_wheel_height,
+    rot_pitch as rot_pitch,
+    state_names as state_names,
+)
+
+filter = vertical_filter  # noqa: A001  (the name the tuning code uses: jaxsam.vertical.filter)

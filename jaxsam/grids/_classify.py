@@ -55,7 +55,7 @@ class TraversabilityConfig(eqx.Module):
     max_slope: float = float(np.deg2rad(45.0))
     rough_slope: float = float(np.deg2rad(15.0))
     step_height: float = 0.06
-    max_roughness: float = 0.008
+    max_roughness: float = 0.005
     min_rough_points: int = 5
     min_obstacle_votes: int = 2
     rough_fraction: float = 0.3

@@ -94,9 +94,10 @@ def test_segment_classes_of_steps():
         cls, cost = classify(seg, G.TraversabilityConfig(step_height=0.06))
         pcls, _ = G.label_points(seg, cls, cost)
         at_step = np.asarray(pcls)[np.abs(u - 0.5) < 0.03]
-        away = np.asarray(pcls)[np.abs(u - 0.5) > 0.2]
-        if h > cfg.split_tol:
-            assert np.all(at_step == want)
+        # A step below the split tolerance stays inside a segment (at most max_length long)
+        # and makes it rough; the line segments beyond it are traversable.
+        away = np.asarray(pcls)[np.abs(u - 0.5) > (0.2 if h > cfg.split_tol else cfg.max_length)]
+        assert np.all(at_step == want)
         assert np.all(away == G.TRAVERSABLE)
 
 

@@ -55,10 +55,10 @@ class TraversabilityConfig(eqx.Module):
     max_slope: float = float(np.deg2rad(45.0))
     rough_slope: float = float(np.deg2rad(15.0))
     step_height: float = 0.06
-    max_roughness: float = 0.005
+    max_roughness: float = 0.0055
     min_rough_points: int = 5
     min_obstacle_votes: int = 2
-    rough_fraction: float = 0.3
+    rough_fraction: float = 0.5
 
     def __check_init__(self):
         for name in ("max_slope", "rough_slope", "step_height", "max_roughness", "rough_fraction"):

@@ -230,6 +230,10 @@ def test_malformed_scans_do_not_crash(flat_run):
     grids = pipeline(jnp.asarray(est), tuple(jnp.asarray(x) for x in r), MOUNTS, SPEC)
     for f in ("count", "z_sum", "votes", "step_votes", "cost_sum"):
         assert np.all(np.isfinite(np.asarray(getattr(grids, f))))
+    clean = pipeline(jnp.asarray(poses), ranges, MOUNTS, SPEC)
+    np.testing.assert_array_equal(np.asarray(grids.anchor_index), np.asarray(clean.anchor_index))
+    # Only the malformed scans' points are missing.
+    assert 0 < float(clean.count.sum() - grids.count.sum()) <= 2 * 6 * len(ANGLES)
     m = merge(grids, SPEC, G.anchor_poses(grids, jnp.asarray(poses)), MAP)
     cls = np.asarray(m.classes)
     assert np.all(cls[cls != G.UNKNOWN] == G.TRAVERSABLE)

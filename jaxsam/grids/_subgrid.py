@@ -156,7 +156,8 @@ def assign_subgrids(poses: Float[Array, "T 5"], spec: GridSpec
     """Which sub-grid each time step writes into (a ``lax.scan`` over the poses).
 
     Grid 0 is anchored at pose 0; whenever pose ``t`` lies outside the current grid's
-    ``keep_box`` (in its anchor frame), grid ``g + 1`` is anchored at pose ``t``.
+    ``keep_box`` (in its anchor frame), grid ``g + 1`` is anchored at pose ``t``. Poses with
+    NaN in ``x, y, psi`` never start a grid (pose 0 must be finite).
     Returns (grid index per step ``(T,)``, anchor pose index per grid ``(G,)`` (-1 unused),
     overflow flag).
     """
@@ -169,8 +170,9 @@ def assign_subgrids(poses: Float[Array, "T 5"], spec: GridSpec
         t, pose = tp
         loc = se2_between(anchor[:3], pose[:3])
         inside = (loc[0] >= bx[0]) & (loc[0] <= bx[1]) & (loc[1] >= bx[2]) & (loc[1] <= bx[3])
-        new = ~inside & (g + 1 < G)
-        over = over | (~inside & (g + 1 >= G))
+        leave = ~inside & jnp.all(jnp.isfinite(pose[:3]))  # a NaN pose anchors nothing
+        new = leave & (g + 1 < G)
+        over = over | (leave & (g + 1 >= G))
         g = jnp.where(new, g + 1, g)
         anchor = jnp.where(new, pose, anchor)
         anchors = anchors.at[g].set(jnp.where(new, t, anchors[g]))

@@ -59,12 +59,13 @@ def data_dir() -> Path:
     return Path(env) if env else Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
-def run_jaxsam(g, ls_name, max_iters, repeat=1):
+def run_jaxsam(g, ls_name, max_iters, repeat=1, warmup=True):
     t0 = time.perf_counter()
     solver = make_solver("lm", max_iters, ls_name, g.problem)
     ls = solver.linear_solver
     setup_s = time.perf_counter() - t0
-    sol, compile_s, solve_s = _timed_compiled(solve, g.problem, g.values, solver, repeat=repeat)
+    sol, compile_s, solve_s = _timed_compiled(solve, g.problem, g.values, solver, repeat=repeat,
+                                              warmup=warmup)
     extra = {}
     for a in ("num_chain", "num_border", "num_border_poses", "breaks"):
         if hasattr(ls, a):
@@ -136,6 +137,10 @@ def main(argv=None) -> int:
     p.add_argument("--max-iters", type=int, default=100)
     p.add_argument("--json", help="write the figures as JSON here")
     p.add_argument("--no-gtsam", action="store_true", help="jaxsam only")
+    p.add_argument("--no-warmup", action="store_true",
+                   help="time the first call of the AOT-compiled solve (no untimed warm-up call)")
+    p.add_argument("--no-exact", action="store_true",
+                   help="skip GTSAM's run on g2o's exact cost (slow Python CustomFactors)")
     p.add_argument("--repeat", type=int, default=1,
                    help="timed solves per solver (the fastest is reported; default 1)")
     args = p.parse_args(argv)
@@ -154,7 +159,8 @@ def main(argv=None) -> int:
         n_edges = sum(x.size for x in g.problem.groups)
         print(f"== {path.name}: {g.num_poses} poses, {g.num_points} points, {n_edges} edges, "
               f"n = {g.problem.num_variables}; read {read_s:.3f} s", flush=True)
-        sol, j = run_jaxsam(g, args.linear_solver, args.max_iters, args.repeat)
+        sol, j = run_jaxsam(g, args.linear_solver, args.max_iters, args.repeat,
+                            not args.no_warmup)
         print(f"   jaxsam ({j['linear_solver']}): chi2 {j['initial_chi2']:.6g} -> "
               f"{j['final_chi2']:.10g} in {j['iterations']} it, status {j['status']}, "
               f"compile {j['compile_s']:.2f} s, solve {j['solve_s']:.3f} s", flush=True)
@@ -170,18 +176,20 @@ def main(argv=None) -> int:
             rel = (gt["g2o_chi2_at_gtsam_optimum"] - j["final_chi2"]) / j["final_chi2"]
             dp = xj.poses - xg.poses
             dp[:, 2] = np.angle(np.exp(1j * dp[:, 2]))
+            row.update(gtsam=gt, rel_cost_diff=rel, max_pose_diff=float(np.max(np.abs(dp))),
+                       time_ratio=j["solve_s"] / gt["solve_s"])
+            print(f"   GTSAM ({gt['graph']}): own chi2 {gt['initial_gtsam_chi2']:.6g} -> "
+                  f"{gt['final_gtsam_chi2']:.10g} in {gt['iterations']} it, solve "
+                  f"{gt['solve_s']:.3f} s; g2o chi2 at its optimum {gt['g2o_chi2_at_gtsam_optimum']:.10g}"
+                  f" (rel. diff {rel:+.2e}, max pose diff {row['max_pose_diff']:.2e})", flush=True)
+        if not args.no_gtsam and not args.no_exact:
             re_, ex = run_gtsam_exact(g, args.max_iters)
             xe = from_gtsam(g, re_)
             de = xj.poses - xe.poses
             de[:, 2] = np.angle(np.exp(1j * de[:, 2]))
             ex["rel_cost_diff"] = (ex["final_chi2"] - j["final_chi2"]) / j["final_chi2"]
             ex["max_pose_diff"] = float(np.max(np.abs(de)))
-            row.update(gtsam=gt, rel_cost_diff=rel, max_pose_diff=float(np.max(np.abs(dp))),
-                       time_ratio=j["solve_s"] / gt["solve_s"], gtsam_g2o_cost=ex)
-            print(f"   GTSAM ({gt['graph']}): own chi2 {gt['initial_gtsam_chi2']:.6g} -> "
-                  f"{gt['final_gtsam_chi2']:.10g} in {gt['iterations']} it, solve "
-                  f"{gt['solve_s']:.3f} s; g2o chi2 at its optimum {gt['g2o_chi2_at_gtsam_optimum']:.10g}"
-                  f" (rel. diff {rel:+.2e}, max pose diff {row['max_pose_diff']:.2e})", flush=True)
+            row["gtsam_g2o_cost"] = ex
             print(f"   GTSAM on g2o's exact cost (t2v CustomFactors): chi2 {ex['final_chi2']:.10g} in "
                   f"{ex['iterations']} it, {ex['solve_s']:.2f} s; rel. diff to jaxsam "
                   f"{ex['rel_cost_diff']:+.2e}, max pose diff {ex['max_pose_diff']:.2e}", flush=True)
@@ -195,10 +203,10 @@ def main(argv=None) -> int:
         j = r["jaxsam"]
         if "gtsam" in r:
             gt = r["gtsam"]
-            ex = r["gtsam_g2o_cost"]
+            ex = r.get("gtsam_g2o_cost")
             tail = (f"{gt['g2o_chi2_at_gtsam_optimum']:.10g} | {gt['iterations']} | {gt['solve_s']:.3f} | "
                     f"{r['rel_cost_diff']:+.1e} | {r['time_ratio']:.2f} | "
-                    f"{ex['final_chi2']:.10g} ({ex['rel_cost_diff']:+.1e}) |")
+                    + (f"{ex['final_chi2']:.10g} ({ex['rel_cost_diff']:+.1e}) |" if ex else "- |"))
         else:
             tail = "- | - | - | - | - | - |"
         print(f"| {r['name']} | {r['poses']} | {r['poses'] * 3 + r['points'] * 2} | "

@@ -128,10 +128,11 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
     raise ValueError(f"unknown method {method!r} (gn or lm)")
 
 
-def _timed_compiled(fn, *args, repeat: int = 1):
+def _timed_compiled(fn, *args, repeat: int = 1, warmup: bool = True):
     """AOT-compile ``fn(*args)``; run once (warm-up), then time a second call.
 
-    With ``repeat > 1`` the fastest of that many timed calls is returned (noisy machines).
+    With ``repeat > 1`` the fastest of that many timed calls is returned (noisy machines);
+    ``warmup=False`` times the first call of the compiled function (long benchmarks).
     """
     import equinox as eqx
     import jax
@@ -140,7 +141,8 @@ def _timed_compiled(fn, *args, repeat: int = 1):
     t0 = time.perf_counter()
     compiled = jitted.lower(*args).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(*args))  # warm-up
+    if warmup:
+        jax.block_until_ready(compiled(*args))
     best = float("inf")
     for _ in range(max(1, int(repeat))):
         t0 = time.perf_counter()

@@ -17,7 +17,8 @@ record             fields                                  factor kind / error `
 =================  ======================================  ======================================
 
 Information matrices are the upper triangle of ``Omega``, row-major; they must be positive
-definite. Pose and point vertex ids share one id space; a pose's index in the problem is its
+definite. ``FIX`` ed vertices are fixed variables; with no ``FIX`` and no prior the first pose
+is held fixed (gauge, with a warning); a vertex that no edge touches is held fixed (warning). Pose and point vertex ids share one id space; a pose's index in the problem is its
 rank among the ``VERTEX_SE2`` lines in file order (likewise for points), and the maps back to
 the ids are kept so :func:`write_g2o` writes the original ids and every input line (other
 records, comments and unknown record types verbatim; vertices with their new values).
@@ -71,7 +72,7 @@ class G2oGraph:
         point_ids: ``(M,)`` int64 g2o id of each point index.
         lines: every line of the file, without line ends.
         pose_lines, point_lines: ``(N,)``, ``(M,)`` 0-based index into ``lines`` of each
-            vertex's record.
+            vertex's record (-1: created by ``missing_vertices="odometry"``).
         factor_lines: kind -> ``(k,)`` 0-based line index of each factor of that group.
         unknown: record tag -> count of lines skipped as unknown.
     """

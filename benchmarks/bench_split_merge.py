@@ -5,13 +5,17 @@ Scans are simulated road cross-sections (flat asphalt, a 0.12 m curb face, grave
 
     python benchmarks/bench_split_merge.py [--batch 4096] [--repeats 5]
 
-Prints one JSON line: ``scans_per_s`` (best of the repeats), batch size, compile time.
+Prints one JSON line: ``scans_per_s`` (wall clock, best of the repeats), ``scans_per_cpu_s``
+(scans per second of process CPU time, summed over threads: a figure that a machine shared
+with other jobs does not distort; on ``c`` free cores the wall rate is at least this and at
+most ``c`` times it), batch size, compile time.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -41,13 +45,16 @@ def measure(batch: int = 4096, repeats: int = 5, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(fn(pts, valid, cfg))
     compile_s = time.perf_counter() - t0
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn(pts, valid, cfg))
         best = min(best, time.perf_counter() - t0)
-    return {"scans_per_s": batch / best, "batch": batch, "points_per_scan": pts.shape[1],
-            "compile_s": compile_s, "best_batch_s": best, "devices": str(jax.devices())}
+        best_cpu = min(best_cpu, time.process_time() - c0)
+    return {"scans_per_s": batch / best, "scans_per_cpu_s": batch / best_cpu, "batch": batch,
+            "points_per_scan": pts.shape[1], "compile_s": compile_s, "best_batch_s": best,
+            "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
+            "devices": str(jax.devices())}
 
 
 def main() -> None:

@@ -35,7 +35,9 @@ from the true poses fell in them):
   residual over the cell above 4 mm);
 - ``shared_map_cell_agreement``: same class in Q's map (in P's frame) and P's own map,
   over cells both know;
-- ``scans_per_s``: split-and-merge throughput on this run's 181-point scans, after compile.
+- ``scans_per_s``: split-and-merge throughput on this run's 181-point scans, after compile
+  (wall clock; ``split_merge.scans_per_cpu_s`` per second of CPU time, which other jobs
+  on a shared machine do not distort).
 
 Extras: the same with the strict (zero-tolerance) cell match, for each pose source
 (``*_flat``, ``*_imu``, ``*_truth``), and timings.
@@ -43,6 +45,7 @@ Extras: the same with the strict (zero-tolerance) cell match, for each pose sour
 
 from __future__ import annotations
 
+import os
 import time
 
 import jax
@@ -61,7 +64,7 @@ SOURCES = ("ekf", "flat", "imu", "truth")
 def add_arguments(p) -> None:
     p.add_argument("--scenario", choices=SCENARIOS, default="curb",
                    help="world: curb road (Fig. 18), corridor (Fig. 14), posts and trees, a ditch "
-                        "across the road, rough ground (default curb)")
+                        "beside the road, rough ground (default curb)")
     p.add_argument("--out", default="jaxsam-traversability", help="output folder")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--duration", type=float, default=50.0, help="drive duration (s)")
@@ -95,7 +98,9 @@ def make_terrain(key, scenario: str, undulation: float) -> tr.Terrain:
         world = tr.posts_and_trees(centres, rng.uniform(0.05, 0.2, n), rng.uniform(0.5, 2.0, n),
                                    EXTENT, RES)
     elif scenario == "ditch":
-        world = tr.ditch((14.0, -3.0), (14.0, 3.0), extent=EXTENT, resolution=RES)
+        # A ditch along the road's right edge (the vehicle drives beside it, not into it).
+        world = tr.ditch((4.0, -2.0), (36.0, -2.0), width=0.8, depth=0.3, extent=EXTENT,
+                         resolution=RES)
     elif scenario == "rough":
         world = tr.rough(k1, EXTENT, RES, sigma=0.02, correlation_length=0.3)
     else:
@@ -353,13 +358,15 @@ def split_merge_rate(points2d, valid, batch: int) -> dict:
     cfg = G.SplitMergeConfig()
     with Timer() as tc:
         jax.block_until_ready(fn(P, V, cfg))
-    best = np.inf
+    best, best_cpu = np.inf, np.inf
     for _ in range(3):
+        c0 = time.process_time()
         with Timer() as t:
             jax.block_until_ready(fn(P, V, cfg))
-        best = min(best, t.s)
-    return {"scans_per_s": batch / best, "split_merge_batch": int(P.shape[0]),
-            "split_merge_compile_s": tc.s, "points_per_scan": int(P.shape[1])}
+        best, best_cpu = min(best, t.s), min(best_cpu, time.process_time() - c0)
+    return {"scans_per_s": batch / best, "scans_per_cpu_s": batch / best_cpu,
+            "split_merge_batch": int(P.shape[0]), "split_merge_compile_s": tc.s,
+            "points_per_scan": int(P.shape[1]), "load_average_1min": os.getloadavg()[0]}
 
 
 def run(args) -> int:
@@ -429,7 +436,8 @@ def run(args) -> int:
     pts0, v0 = obs_pts[0]
     sec = jax.vmap(G.cross_section)(pts0, true_p)
     rate = split_merge_rate(sec, v0, args.bench_batch)
-    log(f"split-and-merge: {rate['scans_per_s']:.0f} scans/s of {rate['points_per_scan']} points")
+    log(f"split-and-merge: {rate['scans_per_s']:.0f} scans/s ({rate['scans_per_cpu_s']:.0f} per "
+        f"CPU-s) of {rate['points_per_scan']} points")
 
     e = metrics_of["ekf"]
     metrics = {

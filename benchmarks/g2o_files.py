@@ -101,12 +101,42 @@ def run_gtsam_exact(g, max_iters):
                     "final_chi2": 2 * fg.error(result)}
 
 
-def run_gtsam(g, path, max_iters, repeat=1):
+def _bearing_range_graph(g, fg):
+    """Native GTSAM graph: fg's BetweenFactorPose2 + EDGE_SE2_XY as BearingRangeFactor2D.
+
+    The Cartesian measurement ``z`` becomes bearing ``atan2(z_y, z_x)`` and range ``|z|``
+    with the covariance propagated to first order: a different (range-bearing) cost with
+    nearly the same optimum, all in C++ (for GTSAM's timing only).
+    """
+    import gtsam
+
+    out = gtsam.NonlinearFactorGraph()
+    for k in range(fg.size()):
+        f = fg.at(k)
+        if isinstance(f, gtsam.BetweenFactorPose2):
+            out.add(f)
+    for grp in g.problem.groups:
+        if grp.kind != "point":
+            continue
+        pi, li = (np.asarray(a) for a in grp.indices)
+        for a, b, z, W in zip(pi, li, np.asarray(grp.measurement), np.asarray(grp.sqrt_info)):
+            cov = np.linalg.inv(W.T @ W)
+            r = float(np.hypot(z[0], z[1]))
+            G = np.array([[-z[1] / r ** 2, z[0] / r ** 2], [z[0] / r, z[1] / r]])  # (bearing, range)
+            out.add(gtsam.BearingRangeFactor2D(int(g.pose_ids[a]), int(g.point_ids[b]),
+                                               gtsam.Rot2(float(np.arctan2(z[1], z[0]))), r,
+                                               gtsam.noiseModel.Gaussian.Covariance(G @ cov @ G.T)))
+    return out
+
+
+def run_gtsam(g, path, max_iters, repeat=1, landmarks="custom"):
     import gtsam
 
     t0 = time.perf_counter()
     fg, gauge, initial = to_gtsam(g)
     source = "to_gtsam"
+    if g.num_points and landmarks == "bearing-range":
+        fg, source = _bearing_range_graph(g, fg), "to_gtsam+BearingRange"
     if g.num_points == 0:  # a pose graph: GTSAM's own reader, checked against ours
         rg, _ = gtsam.readG2o(str(path), False)
         if rg.size() != fg.size():
@@ -141,6 +171,9 @@ def main(argv=None) -> int:
                    help="time the first call of the AOT-compiled solve (no untimed warm-up call)")
     p.add_argument("--no-exact", action="store_true",
                    help="skip GTSAM's run on g2o's exact cost (slow Python CustomFactors)")
+    p.add_argument("--gtsam-landmarks", choices=("custom", "bearing-range"), default="custom",
+                   help="EDGE_SE2_XY in GTSAM's timed run: CustomFactor with g2o's exact error "
+                   "(Python callbacks) or native BearingRangeFactor2D (C++, range-bearing cost)")
     p.add_argument("--repeat", type=int, default=1,
                    help="timed solves per solver (the fastest is reported; default 1)")
     args = p.parse_args(argv)
@@ -167,12 +200,12 @@ def main(argv=None) -> int:
         row = {"file": str(path), "name": path.name, "poses": g.num_poses, "points": g.num_points,
                "edges": n_edges, "read_s": read_s, "jaxsam": j}
         if not args.no_gtsam:
-            result, fg, initial, gt = run_gtsam(g, path, args.max_iters, args.repeat)
+            result, fg, initial, gt = run_gtsam(g, path, args.max_iters, args.repeat,
+                                                args.gtsam_landmarks)
             xg = from_gtsam(g, result)
             xj = Values(np.asarray(sol.values.poses), np.asarray(sol.values.points))
             gt["g2o_chi2_at_gtsam_optimum"] = g2o_chi2(g, xg)
-            gt["gtsam_chi2_at_jaxsam_optimum"] = 2 * fg.error(to_gtsam(g, xj)[2]) \
-                if g.num_points else 2 * fg.error(_poses_to_values(g, xj))
+            gt["gtsam_chi2_at_jaxsam_optimum"] = 2 * fg.error(_to_values(g, xj))
             rel = (gt["g2o_chi2_at_gtsam_optimum"] - j["final_chi2"]) / j["final_chi2"]
             dp = xj.poses - xg.poses
             dp[:, 2] = np.angle(np.exp(1j * dp[:, 2]))
@@ -222,12 +255,14 @@ def main(argv=None) -> int:
     return 0
 
 
-def _poses_to_values(g, x):
+def _to_values(g, x):
     import gtsam
 
     v = gtsam.Values()
     for k, p in zip(g.pose_ids.tolist(), x.poses):
         v.insert(k, gtsam.Pose2(*p))
+    for k, p in zip(g.point_ids.tolist(), x.points):
+        v.insert(k, np.asarray(p, dtype=np.float64))
     return v
 
 

@@ -265,7 +265,7 @@ class ChainSchur(eqx.Module):
     chain_cols: jax.Array  # (S, 3)
     border_cols: jax.Array  # (b,)
 
-    def __init__(self, problem, *, border_poses=None, unroll: int = 2):
+    def __init__(self, problem, *, border_poses=None, unroll: int = 1):
         st = chain_structure(problem, border_poses)
         N, n = problem.num_poses, problem.num_variables
         S, b = st.chain.size, st.border_cols.size

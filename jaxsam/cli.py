@@ -19,6 +19,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
               "solve a g2o file (or a batch of same-structure files in one vmapped call)"),
     "mrclam": ("jaxsam.experiments.mrclam", "MR.CLAM real data: C-SAM of five robots vs dead reckoning, own SAM, EKF SLAM"),
     "traversability": ("jaxsam.experiments.traversability", "traversability maps from tilted scans: sub-grids, merged and shared maps (paper Fig. 10, 14, 18)"),
+    "association": ("jaxsam.experiments.association", "rendezvous validation (PCM) and landmark association (JCBB) sweep over the spurious-rendezvous share"),
+    "consistency": ("jaxsam.experiments.consistency", "Monte Carlo consistency: EKF, FEJ-EKF and SAM NEES/ANEES with chi-square bounds (bailey|huang|csam)"),
 }
 
 

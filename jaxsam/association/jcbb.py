@@ -67,9 +67,19 @@ def _ic(x, y, P):
 def individual_compatibility(x, y, P):
     """Squared Mahalanobis distances ``(n, m)`` of every pairing ``x_i - y_j`` (JAX)."""
     x, y, P, d = _check(x, y, P)
-    if x.shape[0] == 0 or y.shape[0] == 0:
-        return np.zeros((x.shape[0], y.shape[0]))
-    return np.asarray(_ic(jnp.asarray(x), jnp.asarray(y), jnp.asarray(P)))
+    n, m = x.shape[0], y.shape[0]
+    if n == 0 or m == 0:
+        return np.zeros((n, m))
+    # pad to a few static sizes (one compile serves many calls); padding is independent unit noise
+    n2, m2 = max(4, 1 << (n - 1).bit_length()), 16 * -(-m // 16)
+    xp = np.zeros((n2, d))
+    xp[:n] = x
+    yp = np.zeros((m2, d))
+    yp[:m] = y
+    idx = np.concatenate([np.arange(n * d), n2 * d + np.arange(m * d)])
+    Pp = np.eye((n2 + m2) * d)
+    Pp[np.ix_(idx, idx)] = P
+    return np.asarray(_ic(jnp.asarray(xp), jnp.asarray(yp), jnp.asarray(Pp)))[:n, :m]
 
 
 def _joint(x, y, P, d, pairs):

@@ -35,7 +35,7 @@ from ..horizontal.observation import cartesian_observation, observation_covarian
 from ..horizontal.problem import Values, make_problem
 from ..horizontal.solver import LevenbergMarquardt, solve
 from . import rendezvous as rdv
-from .consistency import maximum_consistent_set
+from .consistency import maximum_clique
 from .jcbb import jcbb, nearest_neighbour
 from .robust import Huber
 
@@ -54,12 +54,14 @@ class SubMap(NamedTuple):
             missed).
         in_use: ``(max_slots,)`` bool.
         pose_covs: ``(T, 3, 3)`` pose marginals.
+        pose_cov: ``(T, T, 3, 3)`` joint covariance of all poses (for PCM).
     """
 
     values: Values
     assign: np.ndarray
     in_use: np.ndarray
     pose_covs: np.ndarray
+    pose_cov: np.ndarray
 
 
 class AssociationResult(NamedTuple):
@@ -146,7 +148,7 @@ def _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust):
     return p, s.values
 
 
-def submap_from_assignment(cfg, data, v, assign, max_slots=96, robust=Huber(2.0), noise=None) -> SubMap:
+def submap_from_assignment(cfg, data, v, assign, max_slots=48, robust=Huber(2.0), noise=None) -> SubMap:
     """Solve vehicle ``v``'s sub-map for a given detection-to-slot assignment (e.g. the truth)."""
     noise = NoiseParams.from_scenario(cfg.base) if noise is None else noise
     vd = _vehicle_data(data, v, noise)
@@ -159,9 +161,14 @@ def submap_from_assignment(cfg, data, v, assign, max_slots=96, robust=Huber(2.0)
         pts[assign[k]] = _np(transform_point(poses0[vd.pose[k]], jnp.asarray(vd.z[k])))
     p, vals = _solve_submap(cfg, data, v, vd, noise, assign, in_use, Values(poses0, jnp.asarray(pts)), robust)
     T = cfg.base.num_steps
+    return _finish(p, vals, assign, in_use, T)
+
+
+def _finish(p, vals, assign, in_use, T):
     C = _np(_cov_block(p, vals, jnp.asarray(_pose_cols(np.arange(T)))))
-    covs = np.stack([C[3 * i:3 * i + 3, 3 * i:3 * i + 3] for i in range(T)])
-    return SubMap(vals, assign, in_use, covs)
+    full = C.reshape(T, 3, T, 3).transpose(0, 2, 1, 3)
+    covs = full[np.arange(T), np.arange(T)]
+    return SubMap(vals, assign, in_use, covs, full)
 
 
 def _point_jac(x, z):
@@ -175,7 +182,7 @@ def _point_jac(x, z):
 
 
 def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, prob: float = 0.999,
-                 min_sightings: int = 3, max_slots: int = 96, robust=Huber(2.0), noise=None) -> SubMap:
+                 min_sightings: int = 3, max_slots: int = 48, robust=Huber(2.0), noise=None) -> SubMap:
     """Vehicle ``v``'s sub-map from unlabelled detections (sequential association).
 
     Every ``window`` steps the SAM problem of the data so far is solved; the joint covariance
@@ -204,17 +211,16 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
         p, values = _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust)
         win = np.minimum(np.arange(t0, t0 + window), T - 1)
         cols = np.concatenate([_pose_cols(win), slot_cols])
-        C = _np(_cov_block(p, values, jnp.asarray(cols)))
+        C = _np(_cov_block(p, values, jnp.asarray(cols))).copy()
         poses = _np(values.poses)
         pts = _np(values.points).copy()
-        old = in_use.copy()
-        new_cov = {}
         for wi, t in enumerate(range(t0, min(t0 + window, T))):
             dets = at[t]
             if dets.size == 0:
                 continue
             x = poses[t]
-            Stt = C[3 * wi:3 * wi + 3, 3 * wi:3 * wi + 3]
+            tc = np.arange(3 * wi, 3 * wi + 3)
+            Stt = C[np.ix_(tc, tc)]
             xs, Jps, Pzs = [], [], []
             for k in dets:
                 xi, Jp, Rz = _point_jac(x, vd.z[k])
@@ -227,21 +233,12 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
             act = np.nonzero(in_use)[0]
             pairing = -np.ones(n, int)
             if act.size:
-                m = act.size
                 Pxx = Jp @ Stt @ Jp.T
                 for i in range(n):
                     Pxx[2 * i:2 * i + 2, 2 * i:2 * i + 2] += Pzs[i]
-                lc = np.concatenate([3 * window + 2 * act[:, None] + np.arange(2)[None]]).reshape(-1)
-                Pyy = C[np.ix_(lc, lc)].copy()
-                Pty = C[3 * wi:3 * wi + 3][:, lc].copy()
-                for jj, s in enumerate(act):
-                    if not old[s]:  # created in this window: its creation covariance, no cross terms
-                        Pyy[2 * jj:2 * jj + 2, :] = 0.0
-                        Pyy[:, 2 * jj:2 * jj + 2] = 0.0
-                        Pyy[2 * jj:2 * jj + 2, 2 * jj:2 * jj + 2] = new_cov[s]
-                        Pty[:, 2 * jj:2 * jj + 2] = 0.0
-                Pxy = Jp @ Pty
-                Pj = np.block([[Pxx, Pxy], [Pxy.T, Pyy]])
+                lc = (3 * window + 2 * act[:, None] + np.arange(2)[None]).reshape(-1)
+                Pxy = Jp @ C[np.ix_(tc, lc)]
+                Pj = np.block([[Pxx, Pxy], [Pxy.T, C[np.ix_(lc, lc)]]])
                 a = assoc(xs, pts[act], Pj, prob)
                 pairing = np.where(a.pairing >= 0, act[np.maximum(a.pairing, 0)], -1)
             for i, k in enumerate(dets):
@@ -260,9 +257,13 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
                                                "landmark slots; raise max_slots")
                     s = free[0]
                     in_use[s] = True
-                    old[s] = False
                     pts[s] = xs[i]
-                    new_cov[s] = (Jps[i] @ Stt @ Jps[i].T) + Pzs[i]
+                    # EKF-style augmentation of the covariance with the new landmark
+                    sc_ = 3 * window + 2 * s + np.arange(2)
+                    row = Jps[i] @ C[tc, :]
+                    C[sc_, :] = row
+                    C[:, sc_] = row.T
+                    C[np.ix_(sc_, sc_)] = Jps[i] @ Stt @ Jps[i].T + Pzs[i]
                 assign[k] = s
                 count[s] += 1
                 last[s] = t
@@ -272,9 +273,7 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
         assign[assign == s] = -1
         in_use[s] = False
     p, values = _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust)
-    Cp = _np(_cov_block(p, values, jnp.asarray(_pose_cols(np.arange(T)))))
-    covs = np.stack([Cp[3 * i:3 * i + 3, 3 * i:3 * i + 3] for i in range(T)])
-    return SubMap(values, assign, in_use, covs)
+    return _finish(p, values, assign, in_use, T)
 
 
 # --- two vehicles ------------------------------------------------------------------------
@@ -365,7 +364,7 @@ def _cross_associate(cfg, problem, values, subs, method, prob):
 
 
 def associate_two_vehicles(cfg, data, subs=None, *, method: str = "jcbb", prob: float = 0.99,
-                           pcm_prob: float = 0.99, min_consistent: int = 2, nc_max: int = 64,
+                           pcm_prob: float = 0.99, gate_prob: float = 0.99, min_consistent: int = 2, nc_max: int = 64,
                            robust_points=Huber(2.0), robust_rdv=Huber(2.0), noise=None,
                            submap_kw=None) -> AssociationResult:
     """Validate rendezvous, align, associate and merge landmarks, re-solve (module docstring).
@@ -374,6 +373,8 @@ def associate_two_vehicles(cfg, data, subs=None, *, method: str = "jcbb", prob: 
         cfg: :class:`~jaxsam.simulation.association.AssociationScenario`.
         data: :class:`~jaxsam.simulation.association.AssociationData`.
         subs: the two :class:`SubMap` (built with :func:`build_submap` if None).
+        prob: JCBB gate probability (landmarks); pcm_prob: PCM pairwise gate; gate_prob: the
+            final gate of every candidate against the aligned estimate.
         min_consistent: fewest mutual pairs in the consistent set to trust the alignment.
     """
     noise = NoiseParams.from_scenario(cfg.base) if noise is None else noise
@@ -398,7 +399,12 @@ def associate_two_vehicles(cfg, data, subs=None, *, method: str = "jcbb", prob: 
         _np(subs[0].values.poses)[tp], subs[0].pose_covs[tp], _np(subs[1].values.poses)[tp], subs[1].pose_covs[tp],
         _np(data.cand_range)[pairs[:, 0]], _np(data.cand_bearing)[pairs[:, 0]],
         _np(data.cand_range)[pairs[:, 1]], _np(data.cand_bearing)[pairs[:, 1]], noise.sigma_r, noise.sigma_beta)
-    members, _ = maximum_consistent_set(anchors, acovs, pcm_prob)
+    ip, iq = pairs[:, 0], pairs[:, 1]
+    Cpcm, _ = rdv.pairwise_rendezvous_consistency(
+        _np(subs[0].values.poses)[tp], subs[0].pose_cov[np.ix_(tp, tp)], _np(subs[1].values.poses)[tp],
+        subs[1].pose_cov[np.ix_(tp, tp)], _np(data.cand_range)[ip], _np(data.cand_bearing)[ip],
+        _np(data.cand_range)[iq], _np(data.cand_bearing)[iq], noise.sigma_r, noise.sigma_beta, pcm_prob)
+    members = maximum_clique(Cpcm)
     if members.size < min_consistent:
         return separate(f"largest pairwise-consistent set has {members.size} of {pairs.shape[0]} mutual pairs, "
                         f"{min_consistent} needed")
@@ -410,7 +416,7 @@ def associate_two_vehicles(cfg, data, subs=None, *, method: str = "jcbb", prob: 
     acc[cons.reshape(-1)] = True
     prob1 = _joint_problem(cfg, data, subs, no_merge, acc, noise, robust_points, robust_rdv, nc_max)
     v1 = solve(prob1, _joint_init(subs, anchor0), _LM).values
-    _, gate = _candidate_cov_and_gate(cfg, data, prob1, v1, noise, prob)
+    _, gate = _candidate_cov_and_gate(cfg, data, prob1, v1, noise, gate_prob)
     accepted = gate
     if accepted.sum() < 2:
         return separate("no candidate passed the gate against the aligned estimate")
@@ -426,7 +432,7 @@ def associate_two_vehicles(cfg, data, subs=None, *, method: str = "jcbb", prob: 
     return AssociationResult(True, msg, accepted, cons, merge, v3, tuple(subs), v3.poses[2 * T + 1])
 
 
-def oracle_two_vehicles(cfg, data, max_slots: int = 96, nc_max: int = 64, robust=Huber(2.0), noise=None):
+def oracle_two_vehicles(cfg, data, max_slots: int = 48, nc_max: int = 64, robust=Huber(2.0), noise=None):
     """The same pipeline's joint map with the true association (ids, true rendezvous only)."""
     noise = NoiseParams.from_scenario(cfg.base) if noise is None else noise
     T = cfg.base.num_steps
@@ -489,13 +495,18 @@ def evaluate(res, data, layout) -> dict:
     """Rendezvous precision/recall, landmark association F1 (pairwise over detections, both
     vehicles), cross-map merge F1 and the joint map RMSE (m) against the true landmarks."""
     ct = _np(data.cand_true).astype(bool) & _np(data.cand_valid).astype(bool)
+    vP, vQ = (_np(data.det_valid[v]).astype(bool) for v in range(2))
+    tP, tQ = _np(data.det_truth[0]), _np(data.det_truth[1])
     acc = np.asarray(res.accepted, bool)
     tp = int(np.sum(acc & ct))
     prec = tp / acc.sum() if acc.sum() else (1.0 if ct.sum() == 0 else 0.0)
     rec = tp / ct.sum() if ct.sum() else 1.0
-    vP, vQ = (_np(data.det_valid[v]).astype(bool) for v in range(2))
-    tP, tQ = _np(data.det_truth[0]), _np(data.det_truth[1])
     out = dict(rendezvous_precision=float(prec), rendezvous_recall=float(rec), aligned=bool(res.aligned))
+    Ms = res.submaps[0].in_use.size
+    aP, aQ = res.submaps[0].assign, res.submaps[1].assign
+    e_w = np.concatenate([np.where(vP, aP, -1), np.where(vQ & (aQ >= 0), Ms + aQ, -1)])
+    t_w = np.concatenate([np.where(vP, tP, -1), np.where(vQ & (tQ >= 0), 100000 + tQ, -1)])
+    out["within_vehicle_f1"] = float(_f1(*_pair_counts(e_w, t_w)))
     if not res.aligned:
         out.update(landmark_association_f1=float("nan"), cross_map_f1=float("nan"), joint_map_rmse=float("nan"),
                    num_map_landmarks=0, num_false_landmarks=0)

@@ -99,3 +99,74 @@ def rendezvous_innovations(x4, cov12, rng, bearing, sigma_r, sigma_beta):
 def chi2_gate(prob: float, dof: int) -> float:
     """The ``chi2_dof(prob)`` quantile."""
     return float(chi2.ppf(prob, dof))
+
+
+def _anchor_diff(xpi, xpj, xqi, xqj, zpi, zqi, zpj, zqj):
+    from ..geometry import wrap_angle
+    ai = anchor_from_rendezvous(xpi, xqi, zpi, zqi)
+    aj = anchor_from_rendezvous(xpj, xqj, zpj, zqj)
+    return jnp.concatenate([aj[:2] - ai[:2], wrap_angle(aj[2:] - ai[2:])])
+
+
+@jax.jit
+def _pair_consistency(xp, SP, xq, SQ, zp, Rp, zq, Rq, i, j):
+    """Squared Mahalanobis norm of the anchor difference of mutual pairs i and j."""
+    args = (xp[i], xp[j], xq[i], xq[j], zp[i], zq[i], zp[j], zq[j])
+    d = _anchor_diff(*args)
+    J = jax.jacfwd(_anchor_diff, argnums=tuple(range(8)))(*args)
+    JP = jnp.concatenate([J[0], J[1]], 1)
+    JQ = jnp.concatenate([J[2], J[3]], 1)
+    SPij = jnp.block([[SP[i, i], SP[i, j]], [SP[j, i], SP[j, j]]])
+    SQij = jnp.block([[SQ[i, i], SQ[i, j]], [SQ[j, i], SQ[j, j]]])
+    S = JP @ SPij @ JP.T + JQ @ SQij @ JQ.T + J[4] @ Rp[i] @ J[4].T + J[5] @ Rq[i] @ J[5].T \
+        + J[6] @ Rp[j] @ J[6].T + J[7] @ Rq[j] @ J[7].T
+    return d @ jnp.linalg.solve(S, d)
+
+
+@jax.jit
+def _all_pairs(xp, SP, xq, SQ, zp, Rp, zq, Rq):
+    n = xp.shape[0]
+    ii, jj = jnp.meshgrid(jnp.arange(n), jnp.arange(n), indexing="ij")
+    f = jax.vmap(lambda a, b: _pair_consistency(xp, SP, xq, SQ, zp, Rp, zq, Rq, a, b))
+    return f(ii.reshape(-1), jj.reshape(-1)).reshape(n, n)
+
+
+def pairwise_rendezvous_consistency(xp, cov_p, xq, cov_q, rp, bp, rq, bq, sigma_r, sigma_beta,
+                                    prob: float = 0.99):
+    """PCM consistency of mutual rendezvous pairs (Mangelson et al. 2018, for anchors).
+
+    Pair ``i`` implies Q's anchor ``a_i`` from P's and Q's poses at its time and the two
+    measurements. Pairs ``i``, ``j`` are consistent when ``a_j - a_i`` is within the
+    ``chi2_3(prob)`` gate of its covariance, propagated (first order) from the *joint*
+    covariance of each vehicle's two poses (the odometry between the two times, as PCM
+    does for loop closures) and the four measurements.
+
+    Args:
+        xp, xq: ``(n, 3)`` the poses at each pair's time, each vehicle in its own frame.
+        cov_p, cov_q: ``(n, n, 3, 3)`` the joint pose covariance blocks of those poses.
+        rp, bp, rq, bq: ``(n,)`` ranges (m) and bearings (rad), P->Q and Q->P.
+
+    Returns:
+        ``(C (n, n) bool numpy, d2 (n, n))``.
+    """
+    n = int(np.shape(xp)[0])
+    if n == 0:
+        return np.zeros((0, 0), bool), np.zeros((0, 0))
+    m = 8 * -(-n // 8)  # pad to a few static sizes
+
+    def pad(a):
+        a = np.asarray(a, dtype=np.float64)
+        reps = np.concatenate([np.arange(n), np.zeros(m - n, int)])
+        return a[reps]
+
+    cp = np.asarray(cov_p)[np.ix_(*(2 * [np.concatenate([np.arange(n), np.zeros(m - n, int)])]))]
+    cq = np.asarray(cov_q)[np.ix_(*(2 * [np.concatenate([np.arange(n), np.zeros(m - n, int)])]))]
+    rp, bp, rq, bq = (pad(a) for a in (rp, bp, rq, bq))
+    zp, zq = cartesian_observation(jnp.asarray(rp), jnp.asarray(bp)), cartesian_observation(jnp.asarray(rq), jnp.asarray(bq))
+    Rp = observation_covariance(jnp.asarray(rp), jnp.asarray(bp), sigma_r, sigma_beta)
+    Rq = observation_covariance(jnp.asarray(rq), jnp.asarray(bq), sigma_r, sigma_beta)
+    d2 = np.asarray(_all_pairs(jnp.asarray(pad(xp)), jnp.asarray(cp), jnp.asarray(pad(xq)), jnp.asarray(cq),
+                               zp, Rp, zq, Rq))[:n, :n]
+    d2 = 0.5 * (d2 + d2.T)
+    C = (d2 <= chi2.ppf(prob, 3)) | np.eye(n, dtype=bool)
+    return C, d2

@@ -38,7 +38,7 @@ __all__ = ["AssociationScenario", "AssociationLayout", "AssociationData", "make_
 class AssociationScenario(NamedTuple):
     """Configuration (SI units). ``base``: the two-vehicle scenario underneath."""
 
-    base: Scenario = Scenario(max_rendezvous=10)
+    base: Scenario = Scenario(max_rendezvous=10, slip_vehicle=-1)  # slip: see demo / Fig. 7
     vehicle_diameter: float = 0.34        # m (Roomba)
     footprint_tol: float = 0.06           # m: |d - D| below this looks like the other vehicle
     sigma_d: float = 0.015                # m: diameter measurement noise

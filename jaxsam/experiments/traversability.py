@@ -28,8 +28,9 @@ from the true poses fell in them):
 
 - ``obstacle_precision``: predicted obstacle cells with a true obstacle within one cell;
 - ``obstacle_recall``: true obstacle cells with a predicted obstacle within one cell
-  (a true obstacle cell is one holding a terrain node whose height step to a neighbour
-  node exceeds ``step_height``, :func:`jaxsam.simulation.terrain.obstacle_mask`);
+  (a true obstacle cell holds a terrain node whose height step to a neighbour node
+  exceeds ``step_height`` (:func:`jaxsam.simulation.terrain.obstacle_mask`), or where the
+  ground is steeper than ``max_slope`` over a height range of ``step_height``);
 - ``traversable_accuracy``: cells where "predicted traversable" equals "truly
   traversable" (neither obstacle nor rough; rough = RMS of the terrain's high-pass
   residual over the cell above 4 mm);
@@ -123,16 +124,25 @@ def _cells_of_nodes(terrain: tr.Terrain, ms: G.MapSpec, values, reduce="any"):
     return out, cnt
 
 
-def ground_truth(terrain: tr.Terrain, ms: G.MapSpec, step_height: float,
+def ground_truth(terrain: tr.Terrain, ms: G.MapSpec, step_height: float, max_slope: float,
                  rough_rms: float = 0.004):
-    """True class per map cell (TRAVERSABLE / ROUGH / OBSTACLE), from the terrain nodes."""
-    obst_nodes = np.asarray(tr.obstacle_mask(terrain, step_height))
-    obst, _ = _cells_of_nodes(terrain, ms, obst_nodes)
+    """True class per map cell (TRAVERSABLE / ROUGH / OBSTACLE), from the terrain nodes.
+
+    Obstacle nodes: a height step to a neighbour node above ``step_height``
+    (:func:`jaxsam.simulation.terrain.obstacle_mask`), or ground steeper than ``max_slope``
+    (rad) whose height range within 0.35 m reaches ``step_height`` (a ditch wall).
+    """
     h = np.asarray(terrain.heights)
 
-    def box(a, k):
+    def box(a, k, fn=np.mean):
         pad = np.pad(a, k // 2, mode="edge")
-        return np.lib.stride_tricks.sliding_window_view(pad, (k, k)).mean(axis=(-1, -2))
+        return fn(np.lib.stride_tricks.sliding_window_view(pad, (k, k)), axis=(-1, -2))
+
+    gx, gy = np.gradient(h, float(terrain.resolution))
+    steep = np.hypot(gx, gy) >= np.tan(max_slope)
+    tall = box(h, 7, np.max) - box(h, 7, np.min) >= step_height
+    obst_nodes = np.asarray(tr.obstacle_mask(terrain, step_height)) | (steep & tall)
+    obst, _ = _cells_of_nodes(terrain, ms, obst_nodes)
 
     # High-pass residual (height minus its 0.25 m local mean), RMS over 0.35 m around a node.
     rms_node = np.sqrt(box((h - box(h, 5)) ** 2, 7))
@@ -400,7 +410,7 @@ def run(args) -> int:
     pipeline = jax.jit(G.scans_to_subgrids)
     merge = jax.jit(G.merge_subgrids)
 
-    truth_cls = ground_truth(terrain, ms, float(tcfg.step_height))
+    truth_cls = ground_truth(terrain, ms, float(tcfg.step_height), float(tcfg.max_slope))
     obs_pts = [jax.vmap(G.scan_points, in_axes=(0, 0, None))(r, true_p, m) for r, m in zip(ranges_p, mounts)]
     observed = np.zeros((ms.nx, ms.ny), bool)
     for pts, v in obs_pts:

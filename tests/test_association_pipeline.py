@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jaxsam.association import rendezvous as rdv
-from jaxsam.geometry import compose, inverse, inverse_transform_point
+from jaxsam.geometry import compose, inverse
 from jaxsam.horizontal.observation import range_bearing
 from jaxsam.simulation.association import (AssociationScenario, footprint_match, make_association_layout,
                                            simulate_association)

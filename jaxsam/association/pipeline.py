@@ -4,8 +4,9 @@
    landmarks (JCBB or nearest neighbour, on the joint covariance of the current pose and the
    landmarks), re-solving its SAM problem every ``window`` steps; landmarks seen fewer than
    ``min_sightings`` times are clutter and dropped.
-2. :func:`associate_two_vehicles`: rendezvous candidates are validated (mutual check, PCM
-   maximum consistent set on the implied anchors, then gating against the aligned estimate);
+2. :func:`associate_two_vehicles`: rendezvous candidates are validated (mutual check; PCM
+   maximum consistent set of the anchors implied by the mutual pairs, pairwise tests on the
+   sub-maps' joint pose covariances; then every candidate gated against the aligned estimate);
    if none survive, the sub-maps stay separate and the result says so (``aligned=False``,
    ``message``, and a warning). Otherwise the joint problem (anchors, landmarks kept
    separate) is solved; Q's landmarks are associated to P's on the joint marginal
@@ -23,11 +24,10 @@ import warnings
 from typing import NamedTuple
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import compose, transform_point
+from ..geometry import transform_point
 from ..horizontal import factors as F
 from ..horizontal.csam import NoiseParams, dead_reckoning
 from ..horizontal.linear import DenseCholesky, linearize
@@ -316,8 +316,6 @@ def _joint_problem(cfg, data, subs, merge, accepted, noise, robust_points, robus
 
 
 def _joint_init(subs, anchor):
-    xq = compose(anchor[None], subs[1].values.poses)
-    del xq
     poses = jnp.concatenate([subs[0].values.poses, subs[1].values.poses, jnp.zeros((1, 3)), anchor[None]])
     qpts = transform_point(anchor[None], subs[1].values.points)
     return Values(poses, jnp.concatenate([subs[0].values.points, qpts]))
@@ -329,12 +327,9 @@ def _candidate_cov_and_gate(cfg, data, problem, values, noise, prob):
     o = _np(data.cand_vehicle).astype(int)
     t = np.clip(_np(data.cand_time).astype(int), 0, T - 1)
     ids = np.stack([o * T + t, 2 * T + o, (1 - o) * T + t, 2 * T + 1 - o], 1)  # (Nc, 4)
-    uniq, inv = np.unique(ids.reshape(-1), return_inverse=True)
-    nfix = 2 * T + 2  # pad to a static number of columns: every pose
-    del nfix
+    # all pose columns: a static shape, one compile
     C = _np(_cov_block(problem, values, jnp.asarray(_pose_cols(np.arange(2 * T + 2)))))
     blk = np.stack([C[np.ix_(_pose_cols(i4), _pose_cols(i4))] for i4 in ids])
-    del uniq, inv
     x4 = _np(values.poses)[ids]
     d2 = _np(rdv.rendezvous_innovations(x4, blk, _np(data.cand_range), _np(data.cand_bearing),
                                         noise.sigma_r, noise.sigma_beta))

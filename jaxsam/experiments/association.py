@@ -139,6 +139,9 @@ def run(args) -> int:
     ax[0].set_title("association quality")
     ax[1].plot(rates, [e["joint_map_rmse"] for e in sweep], "o-", label="estimated association")
     ax[1].plot(rates, [e["joint_map_rmse_oracle"] for e in sweep], "s--", label="true association (oracle)")
+    top = np.nanmax([e["joint_map_rmse"] for e in sweep] + [e["joint_map_rmse_oracle"] for e in sweep])
+    if np.isfinite(top):
+        ax[1].set_ylim(0, 1.3 * top)
     ax[1].set_xlabel("spurious rendezvous share")
     ax[1].set_ylabel("joint map landmark RMSE (m)")
     ax[1].legend(fontsize=8)

@@ -28,7 +28,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import wrap_angle
-from ..horizontal.observation import range_bearing
 from .two_vehicles import Layout, Scenario, TwoVehicleData, make_layout, simulate
 
 __all__ = ["AssociationScenario", "AssociationLayout", "AssociationData", "make_association_layout",

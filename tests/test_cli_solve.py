@@ -188,3 +188,19 @@ def test_empty_file_is_an_error(tmp_path, capsys):
     p.write_text("# nothing here\n")
     assert main(["solve", str(p)]) == 2
     assert "nothing to solve" in capsys.readouterr().err
+
+
+def test_batch_with_chain_solver_and_gauss_newton(files, reference, tmp_path, capsys):
+    from jaxsam.experiments.solve import _chain_schur
+
+    if _chain_schur() is None:
+        pytest.skip("jaxsam.horizontal.structured.ChainSchur not available")
+    rep = tmp_path / "chain.json"
+    assert main(["solve", "--batch", str(files["a"]), str(files["b"]), "--method", "gn",
+                 "--linear-solver", "chain", "--json", str(rep)]) == 0
+    capsys.readouterr()
+    report = json.loads(rep.read_text())
+    assert report["linear_solver"] == "ChainSchur"
+    for r, k in zip(report["files"], ("a", "b")):
+        assert r["converged"] is True
+        assert r["final_chi2"] == pytest.approx(reference[k][1], rel=1e-8)

@@ -8,8 +8,10 @@ and ``run(args) -> int``; the module is imported only when its command runs, so
 from __future__ import annotations
 
 import argparse
+import difflib
 import importlib
 import sys
+import time
 
 # name -> (module, one-line help). Modules define add_arguments(parser) and run(args).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -21,16 +23,31 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "traversability": ("jaxsam.experiments.traversability", "traversability maps from tilted scans: sub-grids, merged and shared maps (paper Fig. 10, 14, 18)"),
     "association": ("jaxsam.experiments.association", "rendezvous validation (PCM) and landmark association (JCBB) sweep over the spurious-rendezvous share"),
     "consistency": ("jaxsam.experiments.consistency", "Monte Carlo consistency: EKF, FEJ-EKF and SAM NEES/ANEES with chi-square bounds (bailey|huang|csam)"),
+    "tune": ("jaxsam.experiments.tune", "noise sigmas fitted by gradient: C-SAM Laplace likelihood (implicit diff. through the solve) and vertical-EKF innovation NLL"),
 }
+
+
+def _description(module_name: str, help_text: str) -> str:
+    """A command's ``--help`` text: its one-liner, then its module docstring."""
+    try:
+        doc = importlib.import_module(module_name).__doc__ or ""
+    except ImportError as e:  # pragma: no cover - a registered module that does not import
+        return f"{help_text}\n\n(module {module_name} cannot be imported: {e})"
+    return f"{help_text}\n\n{doc.strip()}" if doc.strip() else help_text
 
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="jaxsam",
-        description="jaxsam: C-SAM, vertical EKF and traversability grids in JAX. "
-        "Run 'jaxsam COMMAND --help' for the options of each command.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="jaxsam: C-SAM, vertical EKF and traversability grids in JAX.\n\n"
+        "Each command runs one experiment and writes PNG figures and a metrics.json to\n"
+        "its --out folder, printing progress on stderr.",
+        epilog="Run 'jaxsam COMMAND --help' for what a command does and its options, e.g.\n"
+        "  jaxsam demo --out out/demo\n"
+        "  jaxsam mrclam ../shared/data/mrclam/MRCLAM_Dataset6 --out out/mrclam",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
         p.set_defaults(_module=module)
@@ -38,20 +55,64 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_parser(name: str) -> argparse.ArgumentParser:
+    """The full parser of command ``name`` (imports its module).
+
+    Raises:
+        KeyError: unknown command.
+    """
+    module_name, help_text = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"jaxsam {name}",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     description=_description(module_name, help_text))
+    module.add_arguments(parser)
+    return parser
+
+
+def progress(iterable, total: int | None = None, desc: str = "", file=None):
+    """Yield from ``iterable`` while drawing a text progress bar on stderr.
+
+    A bar redrawn in place on a terminal, one line per 10% otherwise (logs, CI).
+    """
+    file = sys.stderr if file is None else file
+    total = len(iterable) if total is None and hasattr(iterable, "__len__") else total
+    tty = hasattr(file, "isatty") and file.isatty()
+    t0 = time.perf_counter()
+    last = 0
+    for i, item in enumerate(iterable, 1):
+        yield item
+        el = time.perf_counter() - t0
+        if total:
+            frac = i / total
+            if tty:
+                bar = "#" * int(30 * frac)
+                file.write(f"\r{desc} [{bar:<30}] {i}/{total} {el:6.1f} s")
+                if i == total:
+                    file.write("\n")
+            elif int(10 * frac) > last:
+                last = int(10 * frac)
+                file.write(f"{desc} {i}/{total} ({100 * frac:.0f}%) {el:.1f} s\n")
+        elif tty:
+            file.write(f"\r{desc} {i} {el:6.1f} s")
+        file.flush()
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = _build_parser()
+    if argv and not argv[0].startswith("-") and argv[0] not in COMMANDS:
+        close = difflib.get_close_matches(argv[0], list(COMMANDS), n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        parser.error(f"unknown command '{argv[0]}'{hint}; choose from: {', '.join(COMMANDS)}")
     if not argv or argv[0] not in COMMANDS:
-        args = parser.parse_args(argv)  # prints help / error for unknown commands
+        args = parser.parse_args(argv)  # prints help for -h / errors for bad options
         if args.command is None:
             parser.print_help()
             return 0
     name = argv[0]
-    module_name, help_text = COMMANDS[name]
-    module = importlib.import_module(module_name)
-    sub_parser = argparse.ArgumentParser(prog=f"jaxsam {name}", description=help_text)
-    module.add_arguments(sub_parser)
-    args = sub_parser.parse_args(argv[1:])
+    args = command_parser(name).parse_args(argv[1:])
+    module = importlib.import_module(COMMANDS[name][0])
     return int(module.run(args) or 0)
 
 

@@ -163,3 +163,18 @@ def test_near_duplicate_merged_distinct_close_not():
     P = np.eye(8) * s
     res = jcbb(xQ, yP, P, 0.99)
     np.testing.assert_array_equal(res.pairing, [0, -1])
+
+
+def test_duplicate_pairs_merge_near_duplicates_only():
+    from jaxsam.association.pipeline import duplicate_pairs
+    pts = np.array([[1.0, 1.0], [1.01, 0.995], [3.0, 1.0], [3.3, 1.0], [5.0, 0.0], [5.005, 0.0]])
+    cov = np.eye(12) * 0.02 ** 2
+    coseen = np.zeros((6, 6), bool)
+    coseen[4, 5] = coseen[5, 4] = True  # seen in one scan: two distinct landmarks
+    pairs = duplicate_pairs(pts, cov, np.ones(6, bool), coseen, 0.999)
+    assert pairs == [(0, 1)]
+    # correlation matters: a strongly correlated pair 0.3 m apart is not a duplicate either
+    cov2 = np.eye(4) * 0.3 ** 2
+    cov2[0:2, 2:4] = cov2[2:4, 0:2] = np.eye(2) * 0.3 ** 2 * 0.999
+    assert duplicate_pairs(pts[2:4], cov2, np.ones(2, bool), np.zeros((2, 2), bool), 0.999) == []
+    assert duplicate_pairs(pts[2:4], np.eye(4) * 0.3 ** 2, np.ones(2, bool), np.zeros((2, 2), bool), 0.999) == [(0, 1)]

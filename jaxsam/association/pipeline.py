@@ -182,13 +182,16 @@ def _point_jac(x, z):
 
 
 def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, prob: float = 0.999,
-                 min_sightings: int = 3, max_slots: int = 48, robust=Huber(2.0), noise=None) -> SubMap:
+                 min_sightings: int = 3, max_slots: int = 48, robust=Huber(2.0), noise=None,
+                 merge_duplicates: bool = True) -> SubMap:
     """Vehicle ``v``'s sub-map from unlabelled detections (sequential association).
 
     Every ``window`` steps the SAM problem of the data so far is solved; the joint covariance
     of the window's poses and of the landmarks (``H^-1`` columns) gives, for the detections
     of one pose, the joint Gaussian of their map positions and the landmarks, on which
-    ``method`` ("jcbb" or "nn") pairs them; unpaired detections start new landmarks.
+    ``method`` ("jcbb" or "nn") pairs them; unpaired detections start new landmarks. At the
+    end, near-duplicate landmarks (a revisit that failed the gate) are merged on the solved
+    sub-map's marginals (:func:`duplicate_pairs`) and the sub-map re-solved.
 
     Raises:
         ValueError: unknown method. RuntimeError: more than ``max_slots`` landmarks needed.
@@ -273,7 +276,60 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
         assign[assign == s] = -1
         in_use[s] = False
     p, values = _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust)
+    if merge_duplicates:
+        for _ in range(3):
+            pc = _point_cols(T, np.arange(max_slots))
+            Cl = _np(_cov_block(p, values, jnp.asarray(pc)))
+            pairs = duplicate_pairs(_np(values.points), Cl, in_use, _coseen(assign, vd.pose, vd.valid, max_slots),
+                                    prob)
+            if not pairs:
+                break
+            for i, j in pairs:
+                assign[assign == j] = i
+                in_use[j] = False
+            p, values = _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust)
     return _finish(p, values, assign, in_use, T)
+
+
+def _coseen(assign, pose, valid, n):
+    """``(n, n)`` bool: slots observed from one same pose (so they are distinct landmarks)."""
+    M = np.zeros((n, int(pose.max()) + 1 if pose.size else 1), bool)
+    ok = (assign >= 0) & valid
+    M[assign[ok], pose[ok]] = True
+    return (M.astype(int) @ M.T.astype(int)) > 0
+
+
+def duplicate_pairs(points, cov, in_use, coseen, prob: float = 0.999):
+    """Near-duplicate landmarks of one map, greedily by Mahalanobis distance (host-side).
+
+    ``points`` ``(n, 2)``, ``cov`` ``(2n, 2n)`` their joint covariance; two landmarks are a
+    duplicate pair when ``l_i - l_j`` is within the ``chi2_2(prob)`` gate of its covariance
+    ``S_ii + S_jj - S_ij - S_ji`` and they were never seen in one scan (``coseen``); each
+    landmark takes part in at most one pair per call. Returns ``[(keep, drop), ...]``.
+    """
+    from scipy.stats import chi2
+    ids = np.nonzero(in_use)[0]
+    gate = chi2.ppf(prob, 2)
+    cand = []
+    for a_, i in enumerate(ids):
+        for j in ids[a_ + 1:]:
+            if coseen[i, j]:
+                continue
+            d = points[i] - points[j]
+            bi, bj = slice(2 * i, 2 * i + 2), slice(2 * j, 2 * j + 2)
+            S = cov[bi, bi] + cov[bj, bj] - cov[bi, bj] - cov[bj, bi]
+            try:
+                d2 = float(d @ np.linalg.solve(S, d))
+            except np.linalg.LinAlgError:
+                continue
+            if d2 <= gate:
+                cand.append((d2, int(i), int(j)))
+    used, out = set(), []
+    for _, i, j in sorted(cand):
+        if i not in used and j not in used:
+            out.append((i, j))
+            used |= {i, j}
+    return out
 
 
 # --- two vehicles ------------------------------------------------------------------------

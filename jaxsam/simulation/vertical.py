@@ -19,8 +19,8 @@ twin except where stated):
   ray-cast on the terrain (:func:`jaxsam.simulation.terrain.raycast`), plus Gaussian noise;
   ``inf`` when the beam meets nothing within ``max_range``.
 - IMU pitch = body pitch + a constant bias per run (std ``imu_bias``, the "static"
-  error) + white noise (``imu``, the "dynamic" error; the paper's +-2 deg taken as 2
-  sigma). Gyro = body pitch rate + white noise. Odometry = true advance of the front
+  error) + white noise (``imu`` while moving, the "dynamic" error, the paper's +-2 deg
+  taken as 2 sigma; ``imu_rest`` at rest). Gyro = body pitch rate + white noise. Odometry = true advance of the front
   wheel along x + white noise while moving.
 - The drive: standstill, a linear speed ramp, then constant speed.
 """
@@ -64,7 +64,8 @@ class DriveConfig(NamedTuple):
 class SensorNoise(NamedTuple):
     """Sensor and disturbance standard deviations of the simulation (SI units, rad).
 
-    ``range`` (m), ``imu_bias`` (rad, constant per run), ``imu`` (rad, white), ``gyro``
+    ``range`` (m), ``imu_bias`` (rad, constant per run), ``imu`` (rad, white while moving),
+    ``imu_rest`` (rad, white at rest), ``gyro``
     (rad/s), ``odometry`` (m/sqrt(s) while moving), ``body`` (random body angular
     acceleration, rad/s^2/sqrt(Hz)), ``max_range`` (m).
     """
@@ -72,6 +73,7 @@ class SensorNoise(NamedTuple):
     range: float = 0.01
     imu_bias: float = 0.5 * DEG
     imu: float = 1.0 * DEG
+    imu_rest: float = 0.05 * DEG
     gyro: float = 0.5 * DEG
     odometry: float = 0.002
     body: float = 0.1
@@ -217,11 +219,12 @@ def simulate_drive(key: Array, terrain: Terrain, vehicle: Vehicle,
     hit_slope = height_gradient(terrain, hit_xy)[..., 0]
 
     bias = noise.imu_bias * jax.random.normal(k_bias, ())
-    imu = th_r + bias + noise.imu * jax.random.normal(k_imu, (T,))
-    gyro = om_r + noise.gyro * jax.random.normal(k_gyro, (T,))
-    ranges = rng_true + noise.range * jax.random.normal(k_rng, (T, nl))
     dx_true = jnp.diff(x_f)
     moving = dx_true > 0
+    imu_sigma = jnp.where(moving, noise.imu, noise.imu_rest)
+    imu = th_r + bias + imu_sigma * jax.random.normal(k_imu, (T,))
+    gyro = om_r + noise.gyro * jax.random.normal(k_gyro, (T,))
+    ranges = rng_true + noise.range * jax.random.normal(k_rng, (T, nl))
     dx = dx_true + jnp.where(moving, noise.odometry * jnp.sqrt(dt), 0.0) * jax.random.normal(
         k_odo, (T,))
 

@@ -18,7 +18,8 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _model as M
-from ._filter import FilterConfig, FilterInputs, Grid, Prior, _read, _write, default_prior, initial_grid
+from ._filter import (FilterConfig, FilterInputs, Grid, Prior, _pack, _read, _unpack, _write,
+                      default_prior, initial_grid)
 from ._model import Vehicle
 
 
@@ -79,7 +80,7 @@ def imu_only(inputs: FilterInputs, vehicle: Vehicle, config: FilterConfig,
     if prior is None:
         prior = default_prior(vehicle)
     nl = vehicle.n_lasers
-    grid0 = initial_grid(config, vehicle, prior)
+    grid0 = _pack(initial_grid(config, vehicle, prior))
 
     def step(carry, data):
         xf, zf, grid = carry
@@ -97,8 +98,8 @@ def imu_only(inputs: FilterInputs, vehicle: Vehicle, config: FilterConfig,
             beta = th + float(np.asarray(vehicle.laser_tilt)[i])
             dxh = p[0] + r * jnp.cos(beta)
             dzh = p[2] - r * jnp.sin(beta)
-            grid = _write(config, grid, xf2 + dxh, zf2 + dzh, 0.0, 0.0, 0.0, jnp.zeros(3),
-                          jnp.int32(i), k, ok)
+            grid = _write(config, grid, xf2 + dxh, ok, z=zf2 + dzh, writer=float(i),
+                          step=k.astype(float))
             zs.append(jnp.where(ok, zf2 + dzh, jnp.nan))
         return (xf2, zf2, grid), (xf2, zf2, jnp.stack(zs[::-1]), th)
 
@@ -107,7 +108,7 @@ def imu_only(inputs: FilterInputs, vehicle: Vehicle, config: FilterConfig,
     (_, _, grid), (xf, zf, gz, th) = jax.lax.scan(step, (prior.x_front, prior.z_front, grid0),
                                                   data)
     pitch = jnp.where(jnp.isfinite(inputs.imu_pitch), inputs.imu_pitch, jnp.nan)
-    return BaselineOutput(pitch, gz, xf, zf, grid)
+    return BaselineOutput(pitch, gz, xf, zf, _unpack(grid))
 
 
 def grid_profile(grid: Grid) -> tuple[Float[Array, "C"], Float[Array, "C"], Array]:

@@ -114,7 +114,7 @@ class Prior(NamedTuple):
 
 
 def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.0,
-                  sigma_suspension: float = 0.5 * DEG, sigma_alpha: float = 0.1 * DEG,
+                  sigma_suspension: float = 0.5 * DEG, sigma_alpha: float = 0.02 * DEG,
                   sigma_rate: float = 0.2 * DEG, sigma_bias: float = 0.5 * DEG,
                   sigma_d: float = 0.05, sigma_h: float = 0.02, sigma_slope: float = 0.5 * DEG,
                   patch_sigma: float = 0.002) -> Prior:
@@ -151,8 +151,12 @@ class FilterConfig(eqx.Module):
         grid_resolution: cell length (m).
         n_cells: number of cells (static: one compile serves runs of one size).
         gate_prob: chi-square gate probability per measurement group.
-        irregularity_height / irregularity_slope: std (m, -) added to the predicted
-            element height / slope when its gate fires (paper Fig. 12).
+        irregularity_height / irregularity_slope / irregularity_distance: std (m, -, m)
+            added to the predicted element height / slope / hit distance when its gate
+            fires (paper Fig. 12: a step, a crest or an object moved the hit).
+        irregularity_angle: std (rad) added to the predicted body pitch and suspension
+            angle (and that over 0.2 s to their rates) when the IMU, gyro or rear-wheel gate
+            fires (a bump under the wheels), so that these sensors are not locked out.
         slope_fallback: slope std used under a wheel whose cell the lasers never filled.
         keep_covariance: also return the full ``(T, n, n)`` covariances.
         grid_correlation: length (m) over which the errors of consecutive grid cells are
@@ -160,6 +164,16 @@ class FilterConfig(eqx.Module):
             of every grid reading is multiplied by ``grid_correlation / grid_resolution``
             (at least 1), so the run of readings is not counted as independent. A cell is
             read at most once in a row by each group (a wheel at rest re-reads nothing).
+        schmidt_bias: estimate the IMU bias only while the vehicle stands still; while it
+            moves, keep the bias as a Schmidt "consider" parameter (zero gain, covariances
+            kept exact by the Joseph update). Moving, a bias is indistinguishable from a
+            ground slope change, and updating it there lets slope-model errors at kinks
+            pull it away (and the ground heights drift with it).
+        reacquire_after: a laser whose valid range has been rejected this many steps in a
+            row, or whose predicted beam no longer meets its element's ground line, has its
+            element re-initialised from the range (like a new landmark in EKF SLAM: mean
+            from the measurement and the predicted pitch, covariance through the Jacobian,
+            slope reset with ``irregularity_slope``); that range is then not used again.
         disabled: measurement groups to ignore (names from ``group_labels``, or
             ``"grid"`` for all grid rows), for ablations.
     """
@@ -170,10 +184,14 @@ class FilterConfig(eqx.Module):
     gate_prob: float = eqx.field(default=0.999, static=True)
     irregularity_height: float = eqx.field(default=0.05, static=True)
     irregularity_slope: float = eqx.field(default=0.3, static=True)
+    irregularity_distance: float = eqx.field(default=0.05, static=True)
+    irregularity_angle: float = eqx.field(default=0.5 * DEG, static=True)
     slope_fallback: float = eqx.field(default=0.05, static=True)
     keep_covariance: bool = eqx.field(default=False, static=True)
     disabled: tuple = eqx.field(default=(), static=True)
     grid_correlation: float = eqx.field(default=0.3, static=True)
+    schmidt_bias: bool = eqx.field(default=True, static=True)
+    reacquire_after: int = eqx.field(default=4, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -286,6 +304,28 @@ class FilterOutput(NamedTuple):
 
 
 # --------------------------------------------------------------------------- grid helpers
+# Inside the scan the grid is one packed (n_cells, len(_F)) array: one gather per read and
+# one scatter per write (much cheaper under vmap than a dozen separate arrays).
+
+_F = ("z", "s", "var_h", "var_s", "acc0", "acc1", "acc2", "x", "beta_h", "beta_s", "b_ref",
+      "writer", "step")
+_FI = {name: j for j, name in enumerate(_F)}
+
+
+def _pack(grid: Grid) -> Array:
+    cols = [grid.z, grid.s, grid.var_h, grid.var_s, grid.acc[:, 0], grid.acc[:, 1],
+            grid.acc[:, 2], grid.x, grid.beta_h, grid.beta_s, grid.b_ref,
+            grid.writer.astype(float), grid.step.astype(float)]
+    return jnp.stack(cols, axis=1)
+
+
+def _unpack(a: Array) -> Grid:
+    c = {name: a[..., j] for j, name in enumerate(_F)}
+    acc = jnp.stack([c["acc0"], c["acc1"], c["acc2"]], axis=-1)
+    return Grid(z=c["z"], s=c["s"], var_h=c["var_h"], var_s=c["var_s"], acc=acc, x=c["x"],
+                beta_h=c["beta_h"], beta_s=c["beta_s"], b_ref=c["b_ref"],
+                writer=jnp.round(c["writer"]).astype(jnp.int32),
+                step=jnp.round(c["step"]).astype(jnp.int32))
 
 
 def _cell(cfg: FilterConfig, x):
@@ -294,28 +334,24 @@ def _cell(cfg: FilterConfig, x):
     return jnp.clip(c, 0, cfg.n_cells - 1), inside
 
 
-def _read(cfg: FilterConfig, grid: Grid, x):
+def _read(cfg: FilterConfig, packed: Array, x):
     """Grid values at along-track ``x``: height extrapolated with the stored slope."""
     c, inside = _cell(cfg, x)
-    written = inside & (grid.writer[c] >= 0)
-    z = grid.z[c] + grid.s[c] * (x - grid.x[c])
-    return dict(cell=c, z=z, s=grid.s[c], var_h=grid.var_h[c], var_s=grid.var_s[c], acc=grid.acc[c],
-                beta_h=grid.beta_h[c], beta_s=grid.beta_s[c], b_ref=grid.b_ref[c],
-                writer=grid.writer[c], written=written)
+    row = packed[c]
+    v = {name: row[j] for j, name in enumerate(_F)}
+    v["written"] = inside & (v["writer"] >= 0)
+    v["z"] = v["z"] + v["s"] * (x - v["x"])
+    v["cell"] = c
+    return v
 
 
-def _write(cfg: FilterConfig, grid: Grid, x, z, s, var_h, var_s, acc, writer, step, ok,
-           beta_h=0.0, beta_s=0.0, b_ref=0.0):
+def _write(cfg: FilterConfig, packed: Array, x, ok, **values):
+    """Write ``values`` (names of ``_F``; missing ones are 0) at along-track ``x`` if ``ok``."""
     c, inside = _cell(cfg, x)
     ok = ok & inside
-
-    def put(a, v):
-        return a.at[c].set(jnp.where(ok, v, a[c]))
-
-    return Grid(put(grid.z, z), put(grid.s, s), put(grid.var_h, var_h), put(grid.var_s, var_s),
-                put(grid.acc, acc), put(grid.x, x), put(grid.beta_h, beta_h),
-                put(grid.beta_s, beta_s), put(grid.b_ref, b_ref), put(grid.writer, writer),
-                put(grid.step, step))
+    values = dict(values, x=x)
+    row = jnp.stack([jnp.asarray(values.get(name, 0.0), dtype=float) for name in _F])
+    return packed.at[c].set(jnp.where(ok, row, packed[c]))
 
 
 def initial_grid(cfg: FilterConfig, vehicle: Vehicle, prior: Prior) -> Grid:
@@ -341,27 +377,37 @@ def initial_grid(cfg: FilterConfig, vehicle: Vehicle, prior: Prior) -> Grid:
 # --------------------------------------------------------------------------- the filter
 
 
-def _group_nis(nu, S, groups_rows):
+def _nis_groups(nu, S, pairs, singles):
+    """NIS per group, closed form: 2x2 blocks at row pairs, then 1x1 rows."""
     out = []
-    for rows in groups_rows:
-        idx = np.asarray(rows)
-        Sg = S[np.ix_(idx, idx)]
-        ng = nu[idx]
-        out.append(ng @ jnp.linalg.solve(Sg, ng))
-    return jnp.stack(out)
+    if pairs:
+        i0 = np.asarray([p[0] for p in pairs])
+        i1 = np.asarray([p[1] for p in pairs])
+        a, bb, c = S[i0, i0], S[i0, i1], S[i1, i1]
+        p, q = nu[i0], nu[i1]
+        out.append((c * p * p - 2 * bb * p * q + a * q * q) / (a * c - bb * bb))
+    if singles:
+        i = np.asarray(singles)
+        out.append(nu[i] ** 2 / S[i, i])
+    return jnp.concatenate(out)
 
 
 def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
     nl = vehicle.n_lasers
     n = M.state_size(nl)
-    m = M.measurement_size(nl)
+    nw = M.process_noise_size(nl)
     groups = M.measurement_groups(nl)
     G = int(groups.max()) + 1
     groups_rows = [np.flatnonzero(groups == g) for g in range(G)]
+    pairs = [tuple(r) for r in groups_rows if len(r) == 2]
+    singles = [int(r[0]) for r in groups_rows if len(r) == 1]
+    # _nis_groups returns pairs first, then singles: that is the group order here
+    assert [g for g in range(G) if len(groups_rows[g]) == 2] == list(range(len(pairs)))
     group_dof = np.array([len(r) for r in groups_rows])
     g1, g2 = cfg.gates
     gate = jnp.asarray(np.where(group_dof == 1, g1, g2))
-    row_group = jnp.asarray(groups)
+    row_group = np.asarray(groups)
+    first_row = np.asarray([r[0] for r in groups_rows])
     b = vehicle.wheel_dist
     sig_fb2 = cfg.slope_fallback ** 2
     grid_group = [nl + 3 + i for i in range(nl)]
@@ -374,10 +420,26 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
            for lab in glabels]
     enabled = jnp.asarray(~np.asarray(off)[groups])
     kappa = max(1.0, cfg.grid_correlation / cfg.grid_resolution)
-    imu_group, gyro_group = nl, nl + 1
+    # inflation of an irregular element (its d, h, s)
+    infl_i = np.zeros((nl, n))
+    for i in range(nl):
+        infl_i[i, M.i_d(i)] = cfg.irregularity_distance ** 2
+        infl_i[i, M.i_h(i)] = cfg.irregularity_height ** 2
+        infl_i[i, M.i_s(i)] = cfg.irregularity_slope ** 2
+    infl_i = jnp.asarray(infl_i)
+    # a robot-sensor gate (IMU, gyro, rear wheel) inflates the robot angles and rates
+    infl_robot = np.zeros(n)
+    infl_robot[[M.I_THETA_R, M.I_THETA_S]] = cfg.irregularity_angle ** 2
+    infl_robot[[M.I_OMEGA_R, M.I_OMEGA_S]] = (cfg.irregularity_angle / 0.2) ** 2
+    infl_robot = jnp.asarray(infl_robot)
+    robot_groups = [nl, nl + 1, nl + 2]
+    eye = jnp.eye(n)
+
+    def f_joint(xw, u):
+        return M.predict_state(vehicle, xw[:n], u, xw[n:])
 
     def step(carry, data):
-        x, P, zf, acc, xf, grid, last = carry
+        x, P, zf, acc, xf, grid, last, misses = carry
         k, dx, rng, imu, gyro, dt, truth = data
         xf2 = xf + dx
 
@@ -396,23 +458,64 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         # grid slope = true slope + beta_s (b_ref - bias) + residual: consider the bias
         sc_f = s_f - bs_f * front["b_ref"]
         sc_r = s_r - bs_r * rear["b_ref"]
-        dz_front = dx * s_f
-        dz_var = dx * dx * vs_f
+        # front-wheel height change: the secant of the grid heights under the front wheel
+        # (telescopes to "the wheel stands on the mapped ground"); each cell's error is
+        # beta_h (b_ref - bias) + residual, so the change carries a known bias dependence.
+        f1 = _read(cfg, grid, xf)
+        f2 = _read(cfg, grid, xf2)
+        both = f1["written"] & f2["written"]
+        dz_grid = f2["z"] - f1["z"]
+        a_inc = f2["beta_h"] * f2["b_ref"] - f1["beta_h"] * f1["b_ref"]
+        b_inc = f2["beta_h"] - f1["beta_h"]
+        crossed = (f1["cell"] != f2["cell"]).astype(float)
+        dz_meas = jnp.where(both, dz_grid, dx * s_f)
+        a_inc = jnp.where(both, a_inc, dx * bs_f * front["b_ref"])
+        b_inc = jnp.where(both, b_inc, dx * bs_f)
+        dz_var = dx * dx * vs_f + jnp.where(both, crossed * params.height ** 2
+                                            * cfg.grid_resolution, 0.0)
         scale = dx / (b * cos_a * dt)
-        u = StepInput(dt=dt, dx=dx, dz_front=dx * sc_f, alpha_rate=scale * (sc_r - sc_f),
-                      dz_bias=dx * bs_f, alpha_rate_bias=scale * (bs_r - bs_f))
+        u = StepInput(dt=dt, dx=dx, dz_front=dz_meas - a_inc, alpha_rate=scale * (sc_r - sc_f),
+                      dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f))
         alpha_var = scale * scale * (vs_r + vs_f)
 
-        # ---- predict
-        w0 = jnp.zeros(M.process_noise_size(nl))
-        x_pred, beam_ok = M.predict_state(vehicle, x, u, w0)
-        F = jax.jacfwd(lambda xx: M.predict_state(vehicle, xx, u, w0)[0])(x)
-        Gw = jax.jacfwd(lambda ww: M.predict_state(vehicle, x, u, ww)[0])(w0)
+        # ---- predict (one forward-mode pass for d f / d [x, w])
+        xw = jnp.concatenate([x, jnp.zeros(nw)])
+        x_pred, beam_ok = f_joint(xw, u)
+        J = jax.jacfwd(lambda v: f_joint(v, u)[0])(xw)
+        F, Gw = J[:, :n], J[:, n:]
         moved = jnp.stack([x_pred[M.i_d(i)] + dx - x[M.i_d(i)] for i in range(nl)])
         wstd = M.process_noise_std(params, u, jax.lax.stop_gradient(moved), dz_var, alpha_var)
-        P_pred = F @ P @ F.T + (Gw * wstd[None, :] ** 2) @ Gw.T
-        zf2 = zf + dz_front
-        acc2 = acc + jnp.stack([dz_var, dx * bs_f * front["b_ref"], dx * bs_f])
+        Gs = Gw * wstd[None, :]
+        P_pred = F @ P @ F.T + Gs @ Gs.T
+        zf2 = zf + dz_meas
+        acc2 = acc + jnp.stack([dz_var, a_inc, b_inc])
+
+        # ---- re-acquire lost elements from their range (flagged as irregular)
+        rng_ok = jnp.isfinite(rng) & (rng > 0)
+        reinit = rng_ok & (~beam_ok | (misses >= cfg.reacquire_after))
+        for i in range(nl):
+            ri = jnp.where(rng_ok[i], rng[i], 1.0)
+
+            def hit_of(xx, rr, i=i):
+                p = M.laser_origin(vehicle, xx[M.I_THETA_R], xx[M.I_THETA_S], i)
+                beta = xx[M.I_THETA_R] + jnp.asarray(vehicle.laser_tilt)[i]
+                return jnp.stack([p[0] + rr * jnp.cos(beta), p[2] - rr * jnp.sin(beta)])
+
+            g0 = hit_of(x_pred, ri)
+            Jx = jax.jacfwd(hit_of)(x_pred, ri)
+            Jr = jax.jacfwd(hit_of, argnums=1)(x_pred, ri)
+            Tm = eye.at[M.i_d(i)].set(Jx[0]).at[M.i_h(i)].set(Jx[1]).at[M.i_s(i)].set(0.0)
+            xr_ = x_pred.at[M.i_d(i)].set(g0[0]).at[M.i_h(i)].set(g0[1]).at[M.i_s(i)].set(0.0)
+            Pr_ = Tm @ P_pred @ Tm.T
+            Pr_ = Pr_.at[M.i_d(i), M.i_d(i)].add(Jr[0] ** 2 * params.range ** 2)
+            Pr_ = Pr_.at[M.i_h(i), M.i_h(i)].add(Jr[1] ** 2 * params.range ** 2)
+            Pr_ = Pr_.at[M.i_d(i), M.i_h(i)].add(Jr[0] * Jr[1] * params.range ** 2)
+            Pr_ = Pr_.at[M.i_h(i), M.i_d(i)].add(Jr[0] * Jr[1] * params.range ** 2)
+            Pr_ = Pr_.at[M.i_d(i), M.i_d(i)].add(params.pseudo ** 2)  # the beam footprint
+            Pr_ = Pr_.at[M.i_s(i), M.i_s(i)].set(cfg.irregularity_slope ** 2)
+            x_pred = jnp.where(reinit[i], xr_, x_pred)
+            P_pred = jnp.where(reinit[i], Pr_, P_pred)
+        beam_ok = beam_ok & ~reinit
 
         # ---- measurements: values, validity, noise
         xr2 = xf2 - b * jnp.cos(x_pred[M.I_THETA_R] - x_pred[M.I_THETA_S])
@@ -428,23 +531,21 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         imu_ok, gyro_ok = jnp.isfinite(imu), jnp.isfinite(gyro)
         y += [jnp.where(imu_ok, imu, 0.0), jnp.where(gyro_ok, gyro, 0.0)]
         valid += [imu_ok, gyro_ok]
-        R += [params.imu ** 2, params.gyro ** 2]
+        R += [jnp.where(dx != 0.0, params.imu, params.imu_rest) ** 2, params.gyro ** 2]
         hb += [0.0, 0.0]
         # grid value - z_f = relative truth + (A1 - A2) - (B1 - B2) bias + beta (b_ref - bias)
-        y.append(rear2["z"] - zf2 - (rear2["acc"][1] - acc2[1]) - rear2["beta_h"] * rear2["b_ref"])
-        hb.append(acc2[2] - rear2["acc"][2] - rear2["beta_h"])
+        y.append(rear2["z"] - zf2 - (rear2["acc1"] - acc2[1]) - rear2["beta_h"] * rear2["b_ref"])
+        hb.append(acc2[2] - rear2["acc2"] - rear2["beta_h"])
         valid.append(rear2["written"] & (rear2["cell"] != last[0]))
-        R.append(kappa * (rear2["var_h"] + jnp.maximum(acc2[0] - rear2["acc"][0], 0.0)
+        R.append(kappa * (rear2["var_h"] + jnp.maximum(acc2[0] - rear2["acc0"], 0.0)
                           + params.grid ** 2) + params.wheel ** 2)
         cells = [rear2["cell"]]
-        hits = []
         for i in range(nl):
             hit = _read(cfg, grid, xf2 + x_pred[M.i_d(i)])
-            hits.append(hit)
-            y.append(hit["z"] - zf2 - (hit["acc"][1] - acc2[1]) - hit["beta_h"] * hit["b_ref"])
-            hb.append(acc2[2] - hit["acc"][2] - hit["beta_h"])
+            y.append(hit["z"] - zf2 - (hit["acc1"] - acc2[1]) - hit["beta_h"] * hit["b_ref"])
+            hb.append(acc2[2] - hit["acc2"] - hit["beta_h"])
             valid.append(hit["written"] & (hit["writer"] != i) & (hit["cell"] != last[1 + i]))
-            R.append(kappa * (hit["var_h"] + jnp.maximum(acc2[0] - hit["acc"][0], 0.0)
+            R.append(kappa * (hit["var_h"] + jnp.maximum(acc2[0] - hit["acc0"], 0.0)
                               + params.grid ** 2))
             cells.append(hit["cell"])
         y = jnp.stack(y)
@@ -455,57 +556,65 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         H = jax.jacfwd(lambda xx: M.measure(vehicle, xx))(x_pred)
         H = H.at[:, M.I_BIAS].add(hb)
 
-        def innovations(Pp, mask):
-            Hm = jnp.where(mask[:, None], H, 0.0)
-            nu = jnp.where(mask, y - h_pred, 0.0)
-            S = Hm @ Pp @ Hm.T + jnp.diag(jnp.where(mask, R, 1.0))
-            return Hm, nu, S
-
-        # ---- pass 1: gates
-        vmask = valid
-        _, nu1, S1 = innovations(P_pred, vmask)
-        nis1 = _group_nis(nu1, S1, groups_rows)
-        gvalid = jnp.stack([valid[r[0]] for r in groups_rows])
+        # ---- pass 1: gates (rows of invalid inputs are cut out of S)
+        nu_all = y - h_pred
+        Hv = jnp.where(valid[:, None], H, 0.0)
+        nu1 = jnp.where(valid, nu_all, 0.0)
+        Rv = jnp.where(valid, R, 1.0)
+        HP = Hv @ P_pred
+        S1 = HP @ Hv.T + jnp.diag(Rv)
+        nis1 = _nis_groups(nu1, S1, pairs, singles)
+        gvalid = valid[first_row]
         gated = gvalid & (nis1 > gate)
         irregular = jnp.stack([gated[i] | gated[grid_group[i]] for i in range(nl)])
 
         # ---- pass 2: inflate the irregular elements, redo, skip what still fails
-        infl = jnp.zeros(n)
-        for i in range(nl):
-            infl = infl.at[M.i_h(i)].set(jnp.where(irregular[i], cfg.irregularity_height ** 2, 0.0))
-            infl = infl.at[M.i_s(i)].set(jnp.where(irregular[i], cfg.irregularity_slope ** 2, 0.0))
+        bump = gated[robot_groups[0]] | gated[robot_groups[1]] | gated[robot_groups[2]]
+        infl = jnp.sum(jnp.where(irregular[:, None], infl_i, 0.0), axis=0)
+        infl = infl + jnp.where(bump, infl_robot, 0.0)
         P_pred2 = P_pred + jnp.diag(infl)
-        _, nu2, S2 = innovations(P_pred2, vmask)
-        nis2 = _group_nis(nu2, S2, groups_rows)
+        HI = Hv * infl[None, :]
+        S2 = S1 + HI @ Hv.T
+        nis2 = _nis_groups(nu1, S2, pairs, singles)
         used = gvalid & (nis2 <= gate)
         mask = used[row_group]
-        Hm, nu, S = innovations(P_pred2, mask)
+        mm = mask[:, None] & mask[None, :]
+        S = jnp.where(mm, S2, 0.0) + jnp.diag(jnp.where(mask, 0.0, 1.0))
+        nu = jnp.where(mask, nu_all, 0.0)
+        Hm = jnp.where(mask[:, None], H, 0.0)
 
         # ---- update (Joseph form)
-        cho = jax.scipy.linalg.cho_factor(S)
-        K = jax.scipy.linalg.cho_solve(cho, Hm @ P_pred2).T
+        HPm = jnp.where(mask[:, None], HP + HI, 0.0)   # = Hm @ P_pred2
+        cho = jax.scipy.linalg.cho_factor(S, lower=True)
+        K = jax.scipy.linalg.cho_solve(cho, HPm).T
+        if cfg.schmidt_bias:
+            # while moving the bias is a "consider" parameter (Schmidt-Kalman): no gain
+            K = K.at[M.I_BIAS].multiply(jnp.where(dx != 0.0, 0.0, 1.0))
         x_new = x_pred + K @ nu
-        IKH = jnp.eye(n) - K @ Hm
+        IKH = eye - K @ Hm
         Rm = jnp.where(mask, R, 0.0)
-        P_new = IKH @ P_pred2 @ IKH.T + (K * Rm[None, :]) @ K.T
+        Ks = K * jnp.sqrt(Rm)[None, :]
+        P_new = IKH @ P_pred2 @ IKH.T + Ks @ Ks.T
         P_new = 0.5 * (P_new + P_new.T)
         logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(cho[0])))
         maha = nu @ jax.scipy.linalg.cho_solve(cho, nu)
         nll_k = 0.5 * (maha + logdet + jnp.sum(mask) * jnp.log(2.0 * jnp.pi))
 
         # ---- store the filtered ground states (near laser last, so it wins a shared cell)
-        ground_z = []
+        pbb = P_new[M.I_BIAS, M.I_BIAS]
         for i in reversed(range(nl)):
-            xi = xf2 + x_new[M.i_d(i)]
-            zi = zf2 + x_new[M.i_h(i)]
-            pbb = P_new[M.I_BIAS, M.I_BIAS]
             bh = P_new[M.i_h(i), M.I_BIAS] / pbb
             bs = P_new[M.i_s(i), M.I_BIAS] / pbb
-            vh = jnp.maximum(P_new[M.i_h(i), M.i_h(i)] - bh * bh * pbb, 1e-12)
-            vs = jnp.maximum(P_new[M.i_s(i), M.i_s(i)] - bs * bs * pbb, 1e-12)
-            grid = _write(cfg, grid, xi, zi, x_new[M.i_s(i)], vh, vs, acc2, jnp.int32(i), k,
-                          used[i], bh, bs, x_new[M.I_BIAS])
+            grid = _write(cfg, grid, xf2 + x_new[M.i_d(i)], used[i],
+                          z=zf2 + x_new[M.i_h(i)], s=x_new[M.i_s(i)],
+                          var_h=jnp.maximum(P_new[M.i_h(i), M.i_h(i)] - bh * bh * pbb, 1e-12),
+                          var_s=jnp.maximum(P_new[M.i_s(i), M.i_s(i)] - bs * bs * pbb, 1e-12),
+                          acc0=acc2[0], acc1=acc2[1], acc2=acc2[2], beta_h=bh, beta_s=bs,
+                          b_ref=x_new[M.I_BIAS], writer=float(i), step=k.astype(float))
         ground_z = jnp.stack([zf2 + x_new[M.i_h(i)] for i in range(nl)])
+        misses = jnp.where(rng_ok & ~used[:nl] & ~reinit, misses + 1, 0)
+        grid_used = jnp.stack([used[wheel_group]] + [used[g] for g in grid_group])
+        last = jnp.where(grid_used, jnp.stack(cells), last)
 
         gnis = jnp.where(used, nis2, 0.0)
         if truth is None:
@@ -516,12 +625,10 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         out = dict(mean=x_new, var=jnp.diag(P_new), x_front=xf2, z_front=zf2, ground_z=ground_z,
                    nll=nll_k, nis=gnis, nees=nees,
                    used=used, invalid=~gvalid, gated=gated, skipped=gvalid & ~used,
-                   irregular=irregular)
+                   irregular=irregular | reinit)
         if cfg.keep_covariance:
             out["cov"] = P_new
-        grid_used = jnp.stack([used[wheel_group]] + [used[g] for g in grid_group])
-        last = jnp.where(grid_used, jnp.stack(cells), last)
-        return (x_new, P_new, zf2, acc2, xf2, grid, last), out
+        return (x_new, P_new, zf2, acc2, xf2, grid, last, misses), out
 
     return step
 
@@ -561,13 +668,15 @@ def vertical_filter(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,
     params = NoiseParams(*[jnp.asarray(v, dtype=float) for v in params]).check()
 
     step = _step_fn(params, vehicle, config)
-    grid0 = initial_grid(config, vehicle, prior)
+    grid0 = _pack(initial_grid(config, vehicle, prior))
     last0 = jnp.full(1 + nl, -1, dtype=jnp.int32)
-    carry0 = (prior.mean, prior.cov, prior.z_front, jnp.zeros(3), prior.x_front, grid0, last0)
+    carry0 = (prior.mean, prior.cov, prior.z_front, jnp.zeros(3), prior.x_front, grid0, last0,
+              jnp.zeros(nl, dtype=jnp.int32))
     ks = jnp.arange(T, dtype=jnp.int32)
     dts = jnp.broadcast_to(inputs.dt, (T,))
     data = (ks, inputs.dx, inputs.ranges, inputs.imu_pitch, inputs.gyro_rate, dts, truth)
-    (_, _, _, _, _, grid, _), out = jax.lax.scan(step, carry0, data)
+    (_, _, _, _, _, grid, _, _), out = jax.lax.scan(step, carry0, data)
+    grid = _unpack(grid)
     flags = Flags(out["used"], out["invalid"], out["gated"], out["skipped"], out["irregular"])
     return FilterOutput(mean=out["mean"], var=out["var"], cov=out.get("cov"),
                         x_front=out["x_front"], z_front=out["z_front"], ground_z=out["ground_z"],

@@ -162,7 +162,8 @@ class NoiseParams(NamedTuple):
         range: laser range noise (m); SICK LMS200 ~ 0.01.
         pseudo: the zero z-component pseudo-measurement of eq. 22 (m): beam width and
             the ground not being a line over the footprint.
-        imu: IMU pitch white noise (rad), the dynamic error.
+        imu: IMU pitch white noise while moving (rad), the dynamic error.
+        imu_rest: IMU pitch white noise at rest (rad); the static error is the bias.
         gyro: gyro pitch-rate noise (rad/s).
         wheel: rear-wheel contact model error of eq. 23 (m), added to the grid variance.
         grid: floor added to the variance of any grid height read back (m), for the
@@ -177,12 +178,13 @@ class NoiseParams(NamedTuple):
     range: float | Array = 0.01
     pseudo: float | Array = 0.003
     imu: float | Array = 1.0 * DEG
+    imu_rest: float | Array = 0.05 * DEG
     gyro: float | Array = 0.5 * DEG
     wheel: float | Array = 0.003
     grid: float | Array = 0.002
     body: float | Array = 0.1
-    alpha_rate: float | Array = 0.01
-    slope: float | Array = 0.03
+    alpha_rate: float | Array = 0.03
+    slope: float | Array = 0.1
     height: float | Array = 0.002
     bias: float | Array = 0.01 * DEG
 

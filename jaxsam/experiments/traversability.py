@@ -83,8 +83,10 @@ EXTENT = (-2.0, 40.0, -8.0, 8.0)
 RES = 0.05
 
 
-def make_terrain(key, scenario: str, undulation: float) -> tr.Terrain:
+def make_terrain(key, scenario: str, undulation: float):
+    """The world's terrain and its point landmarks (``(L, 2)`` post centres, or ``None``)."""
     k1, k2 = jax.random.split(key)
+    landmarks = None
     base = tr.flat(EXTENT, RES)
     if undulation > 0:
         base = tr.rough(k2, EXTENT, RES, sigma=undulation, correlation_length=1.5)
@@ -98,6 +100,7 @@ def make_terrain(key, scenario: str, undulation: float) -> tr.Terrain:
         centres = np.stack([rng.uniform(4, 36, n), rng.choice([-1, 1], n) * rng.uniform(1.2, 4.0, n)], 1)
         world = tr.posts_and_trees(centres, rng.uniform(0.05, 0.2, n), rng.uniform(0.5, 2.0, n),
                                    EXTENT, RES)
+        landmarks = centres
     elif scenario == "ditch":
         # A ditch along the road's right edge (the vehicle drives beside it, not into it).
         world = tr.ditch((4.0, -2.0), (36.0, -2.0), width=0.8, depth=0.3, extent=EXTENT,
@@ -106,7 +109,8 @@ def make_terrain(key, scenario: str, undulation: float) -> tr.Terrain:
         world = tr.rough(k1, EXTENT, RES, sigma=0.02, correlation_length=0.3)
     else:
         raise ValueError(f"unknown scenario {scenario!r}; choose from {SCENARIOS}")
-    return tr.combine(world, base) if undulation > 0 and scenario != "rough" else world
+    terrain = tr.combine(world, base) if undulation > 0 and scenario != "rough" else world
+    return terrain, landmarks
 
 
 # --------------------------------------------------------------------------- ground truth
@@ -312,11 +316,17 @@ def plot_maps(panels, ms: G.MapSpec, path, subgrid_boxes=None):
 
     cmap = ListedColormap(CMAP_COLORS)
     fig, axes = plt.subplots(len(panels), 1, figsize=(12, 2.3 * len(panels) + 0.6), squeeze=False)
-    for ax, (title, cls, boxes) in zip(axes[:, 0], panels):
+    for ax, (title, cls, boxes, *feat) in zip(axes[:, 0], panels):
         ax.imshow(np.asarray(cls).T, origin="lower", extent=ms.extent, cmap=cmap, vmin=-0.5,
                   vmax=3.5, interpolation="nearest", aspect="equal")
+        if feat and feat[0] is not None:  # Features layer: cells holding a SAM landmark
+            i, j = np.nonzero(np.asarray(feat[0]) >= 0)
+            ax.plot(ms.x0 + (i + 0.5) * ms.cell, ms.y0 + (j + 0.5) * ms.cell, "k+", ms=5,
+                    label="SAM landmarks (Features layer)")
         for poly in boxes or ():
             ax.add_patch(Polygon(poly, closed=True, fill=False, lw=0.6, ec="k", alpha=0.6))
+        ax.set_xlim(ms.extent[0], ms.extent[1])
+        ax.set_ylim(ms.extent[2], ms.extent[3])
         ax.set_title(title, fontsize=9)
         ax.set_ylabel("y (m)")
     axes[-1, 0].set_xlabel("x (m)")
@@ -389,7 +399,9 @@ def run(args) -> int:
     k_ter, k_sim, k_align = jax.random.split(key, 3)
     log(f"traversability: scenario {args.scenario}, {args.duration:g} s at {args.speed:g} m/s, "
         f"dt {args.dt:g} s, {args.beams} beams")
-    terrain = make_terrain(k_ter, args.scenario, args.undulation)
+    terrain, landmarks = make_terrain(k_ter, args.scenario, args.undulation)
+    if landmarks is not None:  # SAM's landmark estimates (stand-in: truth + 3 cm noise)
+        landmarks = jnp.asarray(landmarks) + 0.03 * jax.random.normal(k_align, landmarks.shape)
     vehicle = Vehicle()
     mounts = mounts_for(vehicle, args.beams)
     drive_p = DriveConfig(duration=args.duration, dt=args.dt, speed=args.speed, y=0.0)
@@ -406,7 +418,7 @@ def run(args) -> int:
     tcfg = G.TraversabilityConfig()
     spec = G.GridSpec(cell=0.1, nx=100, ny=120, x0=-2.0, y0=-6.0, keep_box=(-1.0, 4.0, -2.0, 2.0),
                       max_grids=16)
-    ms = G.MapSpec(x0=EXTENT[0], y0=-6.0, cell=0.1, nx=int((EXTENT[1] - EXTENT[0]) / 0.1), ny=120)
+    ms = G.MapSpec(x0=EXTENT[0], y0=-7.0, cell=0.1, nx=int((EXTENT[1] - EXTENT[0]) / 0.1), ny=140)
     pipeline = jax.jit(G.scans_to_subgrids)
     merge = jax.jit(G.merge_subgrids)
 
@@ -420,7 +432,7 @@ def run(args) -> int:
     for src in SOURCES:
         with Timer() as tg:
             grids = jax.block_until_ready(pipeline(poses_p[src], ranges_p, mounts, spec, G.SplitMergeConfig(), tcfg))
-        m = merge(grids, spec, G.anchor_poses(grids, poses_p[src]), ms, tcfg)
+        m = merge(grids, spec, G.anchor_poses(grids, poses_p[src]), ms, tcfg, landmarks)
         maps[src], grids_of[src] = m, grids
         metrics_of[src] = map_metrics(m.classes, truth_cls, observed)
         metrics_of[src]["strict"] = map_metrics(m.classes, truth_cls, observed, tol=0)
@@ -434,7 +446,7 @@ def run(args) -> int:
     # Q maps in its own frame; its sub-grids are drawn in P's frame through the alignment.
     # Q's frame is its first true pose: T_PQ = that pose in P's (world) frame.
     poses_q_own = to_frame(poses_q["ekf"], np.asarray(true_q[0, :3]))
-    align_err = jax.random.normal(k_align, (3,)) * jnp.array([0.02, 0.02, np.deg2rad(0.2)])
+    align_err = jax.random.normal(jax.random.fold_in(k_align, 1), (3,)) * jnp.array([0.02, 0.02, np.deg2rad(0.2)])
     T_PQ_hat = jnp.asarray(true_q[0, :3]) + align_err
     grids_q = pipeline(poses_q_own, ranges_q, mounts, spec, G.SplitMergeConfig(), tcfg)
     anchors_q = G.anchors_in_frame(G.anchor_poses(grids_q, poses_q_own), T_PQ_hat)
@@ -462,6 +474,7 @@ def run(args) -> int:
         "shared_map_vs_truth": shared_metrics,
         "alignment_error": np.asarray(align_err).tolist(),
         "vertical_pose_errors_P": vert_p,
+        "feature_cells": int(np.sum(np.asarray(maps["ekf"].features) >= 0)),
         "steps": int(T),
         "lasers": len(mounts),
         "beams": int(args.beams),
@@ -476,7 +489,8 @@ def run(args) -> int:
     boxes = subgrid_polygons(G.anchor_poses(grids_of["ekf"], poses_p["ekf"]), spec)
     truth_show = np.where(observed, truth_cls, G.UNKNOWN)
     plot_maps([("ground truth (cells the lasers saw)", truth_show, None),
-               ("merged sub-grids, vertical-EKF poses (squares: sub-grid worlds)", maps["ekf"].classes, boxes),
+               ("merged sub-grids, vertical-EKF poses (squares: sub-grid worlds)", maps["ekf"].classes, boxes,
+                maps["ekf"].features if landmarks is not None else None),
                ("flat-ground poses", maps["flat"].classes, None),
                ("IMU-only pitch", maps["imu"].classes, None)], ms, out / "maps.png")
     plot_maps([("P's own map (vertical EKF)", maps["ekf"].classes, None),

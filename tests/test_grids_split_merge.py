@@ -6,8 +6,22 @@ import pytest
 
 from jaxsam.grids import SplitMergeConfig, split_and_merge, split_and_merge_batch
 
-sm = jax.jit(split_and_merge)
+_sm = jax.jit(split_and_merge)
 sm_batch = jax.jit(split_and_merge_batch)
+N_PAD = 181
+
+
+def sm(pts, valid, cfg):
+    """split_and_merge on the scan padded to N_PAD points with NaN (invalid) rows, so one
+    compiled function serves every test scan; per-point outputs cut back to the scan."""
+    n = len(pts)
+    P = np.full((N_PAD, 2), np.nan)
+    P[:n] = pts
+    V = np.zeros(N_PAD, bool)
+    V[:n] = True if valid is None else valid
+    seg = _sm(P, V, cfg)
+    return seg._replace(point_segment=seg.point_segment[:n],
+                        point_segment_alt=seg.point_segment_alt[:n])
 INF = float("inf")
 
 

@@ -468,7 +468,12 @@ def associate_two_vehicles(cfg, data, subs=None, *, method: str = "jcbb", prob: 
     prob1 = _joint_problem(cfg, data, subs, no_merge, acc, noise, robust_points, robust_rdv, nc_max)
     v1 = solve(prob1, _joint_init(subs, anchor0), _LM).values
     _, gate = _candidate_cov_and_gate(cfg, data, prob1, v1, noise, gate_prob)
-    accepted = gate
+    # PCM's verdict stands: halves of rejected mutual pairs are not re-admitted by the gate;
+    # candidates never paired (the partner sighting missed) may be
+    rejected = np.zeros(Nc, bool)
+    rejected[np.delete(pairs, members, axis=0).reshape(-1)] = True
+    rejected[cons.reshape(-1)] = False
+    accepted = gate & ~rejected
     if accepted.sum() < 2:
         return separate("no candidate passed the gate against the aligned estimate")
     prob2 = _joint_problem(cfg, data, subs, no_merge, accepted, noise, robust_points, robust_rdv, nc_max)

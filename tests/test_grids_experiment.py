@@ -12,6 +12,14 @@ KEYS = ("obstacle_precision", "obstacle_recall", "traversable_accuracy",
         "shared_map_cell_agreement", "scans_per_s")
 
 
+def test_traversability_command_is_registered(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["traversability", "--help"])
+    assert e.value.code == 0
+    assert "--scenario" in capsys.readouterr().out
+
+
+@pytest.mark.slow  # ~36 s of CPU, mostly compiling the vertical EKF and the grid pipeline
 def test_traversability_command_writes_metrics_and_maps(tmp_path):
     out = tmp_path / "trav"
     rc = main(["traversability", "--out", str(out), "--duration", "7", "--dt", "0.1",

@@ -484,7 +484,7 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         J = jax.jacfwd(lambda v: f_joint(v, u)[0])(xw)
         F, Gw = J[:, :n], J[:, n:]
         moved = jnp.stack([x_pred[M.i_d(i)] + dx - x[M.i_d(i)] for i in range(nl)])
-        wstd = M.process_noise_std(params, u, jax.lax.stop_gradient(moved), dz_var, alpha_var)
+        wstd = M.process_noise_std(params, u, moved, dz_var, alpha_var)
         Gs = Gw * wstd[None, :]
         P_pred = F @ P @ F.T + Gs @ Gs.T
         zf2 = zf + dz_meas
@@ -595,7 +595,7 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         Rm = jnp.where(mask, R, 0.0)
         Ks = K * jnp.sqrt(Rm)[None, :]
         P_new = IKH @ P_pred2 @ IKH.T + Ks @ Ks.T
-        P_new = 0.5 * (P_new + P_new.T)
+        P_new = 0.5 * (P_new + P_new.T) + 1e-12 * eye  # keeps P numerically positive definite
         logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(cho[0])))
         maha = nu @ jax.scipy.linalg.cho_solve(cho, nu)
         nll_k = 0.5 * (maha + logdet + jnp.sum(mask) * jnp.log(2.0 * jnp.pi))
@@ -621,7 +621,10 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
             nees = None
         else:
             e = x_new - truth
-            nees = e @ jnp.linalg.solve(P_new, e)
+            # eigen-decomposition, so a round-off negative eigenvalue cannot flip the sign
+            wv, U = jnp.linalg.eigh(P_new)
+            wv = jnp.maximum(wv, 1e-14 * jnp.max(wv))
+            nees = jnp.sum((U.T @ e) ** 2 / wv)
         out = dict(mean=x_new, var=jnp.diag(P_new), x_front=xf2, z_front=zf2, ground_z=ground_z,
                    nll=nll_k, nis=gnis, nees=nees,
                    used=used, invalid=~gvalid, gated=gated, skipped=gvalid & ~used,

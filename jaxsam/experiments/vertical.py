@@ -1,0 +1,246 @@
+"""``jaxsam vertical``: the vertical EKF against its baselines (paper Fig. 16-17, sec. IV.B-C).
+
+Simulates ``--runs`` seeded drives over the corridor (flat, a small uphill, a plateau, a
+steeper slope, level again) or along a road with a curb and gravel, filters them all in one
+vmapped call, runs the flat-ground and IMU-only baselines, and writes
+
+- ``fig16_pitch.png``: body pitch over run 0 (truth, EKF with 2 sigma, IMU, flat ground);
+- ``fig17_ground_profile.png``: the ground profile of run 0 (truth, EKF, baselines) and its
+  error, with the surface irregularities the filter flagged;
+- ``anees.png``: the ANEES over time with its 95% chi-square bounds;
+- ``metrics.json``: ``ground_rmse_ekf``, ``ground_rmse_flat``, ``ground_rmse_imu`` (m, RMS
+  over all runs of the final ground profile against the truth, on the cells from the start
+  to the last front-wheel position), ``pitch_rmse_ekf``, ``pitch_rmse_imu`` (deg, over all
+  steps and runs), ``anees`` (time mean of the per-step ANEES, normalised by the state size)
+  and ``anees_bounds`` (its per-step two-sided 95% bounds), plus extras (medians,
+  fraction of steps inside the bounds, flat-ground pitch, timings, flags).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ._common import Timer, log, out_dir, save_figure, write_json
+
+SCENARIOS = ("corridor", "curb")
+
+
+def add_arguments(parser):
+    parser.add_argument("--scenario", choices=SCENARIOS, default="corridor",
+                        help="corridor (paper Fig. 14-17) or curb road (Fig. 18-19)")
+    parser.add_argument("--runs", type=int, default=200,
+                        help="Monte Carlo drives, filtered in one vmapped call (default 200)")
+    parser.add_argument("--duration", type=float, default=60.0, help="drive length (s)")
+    parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
+    parser.add_argument("--out", default="jaxsam-vertical", help="output folder")
+
+
+def _chi2_ppf(p: float, dof: float) -> float:
+    """Wilson-Hilferty chi-square quantile (accurate to <1e-3 relative for dof > 50)."""
+    from statistics import NormalDist
+    z = NormalDist().inv_cdf(p)
+    h = 2.0 / (9.0 * dof)
+    return dof * (1.0 - h + z * math.sqrt(h)) ** 3
+
+
+def make_terrain(scenario: str, key):
+    """The scenario's terrain and the lateral path ``y`` (m) the vehicle drives."""
+    import jax
+    from ..simulation import terrain as T
+    if scenario == "corridor":
+        return T.corridor(), 0.0
+    if scenario == "curb":
+        k1, k2 = jax.random.split(key)
+        extent = (-2.0, 38.0, -5.0, 5.0)
+        road = T.curb_road(k1, extent=extent)
+        xs, ys = T.node_coordinates(road)
+        grade = T.corridor_profile(xs, start=8.0, up_length=6.0, up_slope_deg=1.5,
+                                   plateau_length=5.0, steep_length=4.0, steep_slope_deg=-2.5,
+                                   blend=1.0)
+        grade_t = T.Terrain(jax.numpy.broadcast_to(grade[:, None], road.heights.shape),
+                            road.origin, road.resolution)
+        texture = T.rough(k2, extent=extent, sigma=0.002, correlation_length=0.3)
+        return T.combine(road, grade_t, texture), 0.0
+    raise ValueError(f"unknown scenario {scenario!r}; choose from {SCENARIOS}")
+
+
+def run(args) -> int:
+    import jax
+    import jax.numpy as jnp
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import jaxsam  # noqa: F401  (float64)
+    from .. import vertical as V
+    from ..simulation import vertical as SV
+
+    if args.runs < 1:
+        raise SystemExit("--runs must be >= 1")
+    if not args.duration > 0:
+        raise SystemExit("--duration must be > 0 s")
+    out = out_dir(args.out)
+    key = jax.random.PRNGKey(args.seed)
+    k_ter, k_runs = jax.random.split(key)
+    terrain, y = make_terrain(args.scenario, k_ter)
+    vehicle = V.Vehicle()
+    drive = SV.DriveConfig(duration=args.duration, y=y)
+    N, T = args.runs, drive.n_steps
+    log(f"{args.scenario}: {N} runs x {T} steps of {drive.dt} s ({args.duration} s drive)")
+
+    keys = jax.random.split(k_runs, N)
+    sim = jax.jit(jax.vmap(lambda k: SV.simulate_drive(k, terrain, vehicle, drive)))
+    with Timer() as t_sim:
+        truth, inputs = sim(keys)
+        jax.block_until_ready(inputs)
+    log(f"simulated in {t_sim.s:.1f} s")
+    prior = V.default_prior(vehicle, x_front=drive.x_start)
+    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
+                       grid_resolution=0.05)
+    params = V.NoiseParams()
+    x_true = jax.vmap(SV.truth_states)(truth)
+
+    filt = jax.jit(jax.vmap(lambda i, tr: V.vertical_filter(params, i, vehicle, prior, cfg,
+                                                              truth=tr)))
+    with Timer() as t_compile:
+        est = filt(inputs, x_true)
+        jax.block_until_ready(est)
+    with Timer() as t_filter:
+        est = filt(inputs, x_true)
+        jax.block_until_ready(est)
+    log(f"EKF: compile + run {t_compile.s:.1f} s, run {t_filter.s:.2f} s for {N} runs")
+    imu = jax.jit(jax.vmap(lambda i: V.imu_only(i, vehicle, cfg, prior)))(inputs)
+    flat = jax.jit(jax.vmap(lambda i: V.flat_ground(i, vehicle, cfg, prior)))(inputs)
+
+    # ---- ground profiles (final grids) against the truth, on a common set of cells
+    gx = np.asarray(est.grid.x)
+    z_true = np.asarray(SV.ground_height_along(terrain, jnp.asarray(gx), y))
+    written_ekf = np.asarray((est.grid.writer >= 0) & (est.grid.step >= 0))
+    written_imu = np.asarray((imu.grid.writer >= 0) & (imu.grid.step >= 0))
+    x_end = np.asarray(est.x_front[:, -1])[:, None]
+    cells = written_ekf & written_imu & (gx >= drive.x_start) & (gx <= x_end)
+    z0 = float(prior.z_front)
+
+    def rms(err, mask):
+        return float(np.sqrt(np.sum(np.where(mask, err, 0.0) ** 2) / max(np.sum(mask), 1)))
+
+    z_ekf, z_imu = np.asarray(est.grid.z), np.asarray(imu.grid.z)
+    g_ekf = rms(z_ekf - z_true, cells)
+    g_imu = rms(z_imu - z_true, cells)
+    g_flat = rms(z0 - z_true, cells)
+    # IMU-only with its bias removed (the truth's): how much of its error is the bias
+    per_run_ekf = [rms((z_ekf - z_true)[r], cells[r]) for r in range(N)]
+
+    deg = 180.0 / np.pi
+    th_true = np.asarray(truth.theta_r)
+    th_ekf = np.asarray(est.mean[..., V._model.I_THETA_R])
+    p_ekf = float(np.sqrt(np.mean((th_ekf - th_true) ** 2))) * deg
+    p_imu = float(np.sqrt(np.nanmean((np.asarray(imu.pitch) - th_true) ** 2))) * deg
+    p_flat = float(np.sqrt(np.nanmean((np.asarray(flat.pitch) - th_true) ** 2))) * deg
+
+    # ---- consistency: ANEES over time with its chi-square bounds
+    n = x_true.shape[-1]
+    nees = np.asarray(est.nees)
+    anees_t = nees.mean(axis=0) / n
+    lo, hi = (_chi2_ppf(0.025, N * n) / (N * n), _chi2_ppf(0.975, N * n) / (N * n))
+    inside = float(np.mean((anees_t >= lo) & (anees_t <= hi)))
+    per_run = nees.mean(axis=1) / n
+    fl = est.flags
+    labels = V.group_labels(vehicle.n_lasers)
+
+    metrics = {
+        "scenario": args.scenario, "runs": N, "steps": T, "dt": drive.dt,
+        "ground_rmse_ekf": g_ekf, "ground_rmse_flat": g_flat, "ground_rmse_imu": g_imu,
+        "ground_rmse_ekf_median_run": float(np.median(per_run_ekf)),
+        "ground_ratio_flat_over_ekf": g_flat / g_ekf, "ground_ratio_imu_over_ekf": g_imu / g_ekf,
+        "pitch_rmse_ekf": p_ekf, "pitch_rmse_imu": p_imu, "pitch_rmse_flat": p_flat,
+        "anees": float(np.mean(anees_t)), "anees_bounds": [lo, hi],
+        "anees_median_over_time": float(np.median(anees_t)),
+        "anees_fraction_of_steps_inside": inside,
+        "anees_runs_median": float(np.median(per_run)),
+        "anees_runs_fraction_below_2": float(np.mean(per_run < 2.0)),
+        "state_size": n,
+        "irregularities_per_run": np.asarray(fl.irregular).sum(axis=(1, 2)).mean(),
+        "skipped_per_run": dict(zip(labels, np.asarray(fl.skipped).sum(axis=1).mean(0).tolist())),
+        "filter_time_s": t_filter.s, "filter_compile_and_run_s": t_compile.s,
+        "simulation_time_s": t_sim.s,
+    }
+    write_json(out / "metrics.json", metrics)
+    log(f"ground RMS: EKF {g_ekf:.4f} m, flat {g_flat:.4f} m, IMU-only {g_imu:.4f} m; "
+        f"pitch RMS: EKF {p_ekf:.3f} deg, IMU {p_imu:.3f} deg; ANEES {metrics['anees']:.2f} "
+        f"(median {metrics['anees_median_over_time']:.2f}) bounds [{lo:.3f}, {hi:.3f}]")
+
+    # ---- Fig. 16: pitch over the run (run 0)
+    t = np.asarray(truth.t[0])
+    sd = np.sqrt(np.asarray(est.var[0, :, V._model.I_THETA_R])) * deg
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    ax.plot(t, np.asarray(imu.pitch[0]) * deg, color="0.75", lw=0.6, label="IMU only")
+    ax.plot(t, np.asarray(flat.pitch[0]) * deg, color="tab:orange", lw=0.6, alpha=0.7,
+            label="flat-ground assumption")
+    ax.plot(t, th_true[0] * deg, "k", lw=1.0, label="truth")
+    ax.plot(t, th_ekf[0] * deg, color="tab:blue", lw=1.0, label="EKF")
+    ax.fill_between(t, th_ekf[0] * deg - 2 * sd, th_ekf[0] * deg + 2 * sd, color="tab:blue",
+                    alpha=0.2, lw=0, label="EKF 2 sigma")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("body pitch (deg, nose down > 0)")
+    ax.set_title(f"Robot pitch angle ({args.scenario}; negative = uphill, paper Fig. 16)")
+    ax.set_ylim(np.nanmin(th_true[0] * deg) - 3, np.nanmax(th_true[0] * deg) + 3)
+    ax.legend(loc="lower left", fontsize=7, ncol=3)
+    ax.grid(alpha=0.3)
+    save_figure(fig, out / "fig16_pitch.png")
+    plt.close(fig)
+
+    # ---- Fig. 17: ground profile (run 0)
+    m0 = cells[0]
+    gx0 = gx[0]
+    irr = np.asarray(fl.irregular[0]).any(axis=1)
+    x_irr = np.asarray(est.x_front[0])[irr] + np.asarray(est.mean[0, irr, V._model.i_d(0)])
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True,
+                                 gridspec_kw=dict(height_ratios=[2, 1]))
+    a1.plot(gx0[m0], z_true[0][m0] * 100, "k", lw=1.2, label="truth")
+    a1.plot(gx0[m0], z_imu[0][m0] * 100, color="0.6", lw=0.7, label="IMU only")
+    a1.plot(gx0[m0], np.full(m0.sum(), z0 * 100), color="tab:orange", lw=0.8,
+            label="flat-ground assumption")
+    a1.plot(gx0[m0], z_ekf[0][m0] * 100, color="tab:blue", lw=1.0, label="EKF")
+    if x_irr.size:
+        a1.plot(x_irr, np.interp(x_irr, gx0, z_ekf[0]) * 100, "rx", ms=4,
+                label="flagged irregularity")
+    a1.set_ylabel("height (cm)")
+    a1.set_title(f"Estimated ground profile ({args.scenario}, run 0; paper Fig. 17, "
+                 "axes not to scale)")
+    a1.legend(fontsize=7, loc="upper left")
+    a1.grid(alpha=0.3)
+    a2.plot(gx0[m0], (z_imu[0] - z_true[0])[m0] * 100, color="0.6", lw=0.7, label="IMU only")
+    a2.plot(gx0[m0], (z_ekf[0] - z_true[0])[m0] * 100, color="tab:blue", lw=1.0, label="EKF")
+    a2.axhline(0, color="k", lw=0.5)
+    a2.set_xlabel("distance along the path (m)")
+    a2.set_ylabel("error (cm)")
+    a2.legend(fontsize=7)
+    a2.grid(alpha=0.3)
+    save_figure(fig, out / "fig17_ground_profile.png")
+    plt.close(fig)
+
+    # ---- ANEES over time
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    ax.semilogy(t, anees_t, color="tab:blue", lw=0.8, label=f"ANEES ({N} runs, / {n} states)")
+    ax.semilogy(t, np.median(nees, axis=0) / n, color="tab:green", lw=0.8,
+                label="median NEES / n")
+    ax.axhline(lo, color="k", ls="--", lw=0.7, label="95% bounds")
+    ax.axhline(hi, color="k", ls="--", lw=0.7)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("NEES / n")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3, which="both")
+    save_figure(fig, out / "anees.png")
+    plt.close(fig)
+    log(f"wrote {out}/metrics.json, fig16_pitch.png, fig17_ground_profile.png, anees.png")
+    return 0
+
+
+def main(argv=None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="jaxsam vertical", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))

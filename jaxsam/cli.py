@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "traversability": ("jaxsam.experiments.traversability", "traversability maps from tilted scans: sub-grids, merged and shared maps (paper Fig. 10, 14, 18)"),
     "association": ("jaxsam.experiments.association", "rendezvous validation (PCM) and landmark association (JCBB) sweep over the spurious-rendezvous share"),
     "consistency": ("jaxsam.experiments.consistency", "Monte Carlo consistency: EKF, FEJ-EKF and SAM NEES/ANEES with chi-square bounds (bailey|huang|csam)"),
+    "vertical": ("jaxsam.experiments.vertical", "vertical EKF (pitch, suspension, ground) vs flat-ground and IMU-only baselines (paper Fig. 16, 17): --scenario corridor|curb"),
     "tune": ("jaxsam.experiments.tune", "noise sigmas fitted by gradient: C-SAM Laplace likelihood (implicit diff. through the solve) and vertical-EKF innovation NLL"),
 }
 

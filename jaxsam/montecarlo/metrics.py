@@ -31,29 +31,41 @@ def pose_error(truth, est):
     return e.at[..., 2].set(wrap_angle(e[..., 2]))
 
 
-def _nees(e, P):
-    c = jax.scipy.linalg.cho_factor(P, lower=True)
-    return e @ jax.scipy.linalg.cho_solve(c, e)
+def _quad2(e, P):
+    """``e^T P^-1 e`` for 2x2 ``P`` in closed form (batched LAPACK calls are slow on CPU)."""
+    a, b, c = P[..., 0, 0], 0.5 * (P[..., 0, 1] + P[..., 1, 0]), P[..., 1, 1]
+    det = a * c - b * b
+    return (c * e[..., 0] ** 2 - 2 * b * e[..., 0] * e[..., 1] + a * e[..., 1] ** 2) / det
+
+
+def _quad3(e, P):
+    """``e^T P^-1 e`` for symmetric 3x3 ``P`` by the adjugate."""
+    P = 0.5 * (P + jnp.swapaxes(P, -1, -2))
+    a, b, c = P[..., 0, 0], P[..., 0, 1], P[..., 0, 2]
+    d, f, i = P[..., 1, 1], P[..., 1, 2], P[..., 2, 2]
+    A = d * i - f * f
+    B = c * f - b * i
+    C = b * f - c * d
+    D = a * i - c * c
+    E = b * c - a * f
+    F = a * d - b * b
+    det = a * A + b * B + c * C
+    x, y, z = e[..., 0], e[..., 1], e[..., 2]
+    q = A * x * x + D * y * y + F * z * z + 2 * (B * x * y + C * x * z + E * y * z)
+    return q / det
 
 
 def pose_nees(truth, est, cov):
     """Pose NEES (3 dof), any leading axes."""
-    e = pose_error(truth, est)
-    f = _nees
-    for _ in range(e.ndim - 1):
-        f = jax.vmap(f)
-    return f(e, cov)
+    return _quad3(pose_error(truth, est), cov)
 
 
 def point_nees(truth, est, cov, valid=None):
     """Landmark NEES (2 dof each) ``(..., M)``; NaN where ``valid`` is False."""
     e = truth - est
     if valid is not None:
-        cov = jnp.where(valid[..., None, None], cov, jnp.eye(2))
-    f = _nees
-    for _ in range(e.ndim - 1):
-        f = jax.vmap(f)
-    n = f(e, cov)
+        cov = jnp.where(valid[..., None, None], cov, jnp.broadcast_to(jnp.eye(2), cov.shape))
+    n = _quad2(e, cov)
     return n if valid is None else jnp.where(valid, n, jnp.nan)
 
 

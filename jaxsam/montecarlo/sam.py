@@ -143,11 +143,12 @@ def sam_at_epochs(layout, trial, epochs, solver=None, keep_poses: bool = False,
     """Solve the masked problem for each epoch in ``epochs`` (``(S,)`` ints), vmapped.
 
     ``solver`` defaults to Levenberg-Marquardt (40 iterations, rtol 1e-9) with
-    ``linear_solver`` (default :func:`default_linear_solver`); marginals use the same
-    linear solver. Call inside ``jit``.
+    ``linear_solver`` (default dense Cholesky; pass ``default_linear_solver(layout)``, built
+    outside ``jit``, for the structured chain solver); marginals use the same linear
+    solver. Call inside ``jit``.
     """
     problem, init = sam_problem(layout, trial)
-    ls = default_linear_solver(problem) if linear_solver is None else linear_solver
+    ls = DenseCholesky() if linear_solver is None else linear_solver
     solver = LevenbergMarquardt(max_iters=40, rtol=1e-9, linear_solver=ls) if solver is None else solver
     M = layout.num_landmarks
 

@@ -194,7 +194,7 @@ def make_layout(cfg: BaileyConfig) -> BaileyLayout:
 def simulate(key, cfg: BaileyConfig, layout: BaileyLayout) -> BaileyData:
     """One trial's noisy controls and observations (jit- and vmap-able over ``key``)."""
     kc, kr, kb = jax.random.split(key, 3)
-    noise = jax.random.normal(kc, layout.controls.shape) * jnp.array([cfg.sigma_v, cfg.sigma_g])
+    noise = jax.random.normal(kc, layout.controls.shape) * jnp.array([cfg.sigma_v, cfg.sigma_g])[None, None, :]
     r, b = range_bearing(layout.truth[layout.obs_pose], layout.landmarks[layout.obs_landmark])
     n = r.shape[0]
     r = r + cfg.sigma_r * jax.random.normal(kr, (n,))

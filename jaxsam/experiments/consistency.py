@@ -1,0 +1,210 @@
+"""``jaxsam consistency``: Monte Carlo consistency of EKF SLAM, FEJ-EKF and SAM (NEES / ANEES).
+
+For ``--runs N`` seeded trials of a scenario (``bailey``: Tim Bailey's simulator set-up;
+``huang``: Huang et al.'s circle; ``csam``: vehicle P of the two-vehicle C-SAM scenario),
+runs the EKF and the FEJ-EKF at every observation epoch and SAM (the solution with the
+data up to epoch ``k``, with marginals) at ``--sam-steps`` evenly spaced epochs on the first
+``--sam-runs`` trials (the same trials: run ``s`` uses ``fold_in(key, s)``), and writes
+
+- ``nees_pose.png``: pose ANEES (3 dof) over time, with the two-sided 95% chi-square
+  bounds for the number of runs of each estimator (the plot of Bailey et al. 2006 and
+  Huang et al. 2008); ``nees_landmarks.png``: the same for landmarks (2 dof, mean over the
+  mapped landmarks of the per-landmark ANEES); ``heading.png``: heading standard deviation
+  reported by each estimator against the RMS heading error; ``scenario.png``: the truth;
+- ``metrics.json``: one entry per estimator (``ekf``, ``fej``, ``sam``) with
+  ``anees_pose_final``, ``fraction_of_steps_inside_bounds`` (pose ANEES inside the 95%
+  bounds), ``ate`` (mean over runs of the RMS position error of the estimate at each
+  evaluated epoch, m), ``runs_per_s`` (after compile) and extras (bounds, landmark ANEES,
+  NIS, RPE, the filters' fractions at the SAM epochs, timings).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._common import log, out_dir, save_figure, write_json
+
+
+def add_arguments(parser):
+    parser.add_argument("--scenario", choices=["bailey", "huang", "csam"], default="bailey")
+    parser.add_argument("--runs", type=int, default=100, help="Monte Carlo runs of the filters (default 100)")
+    parser.add_argument("--sam-runs", type=int, default=None,
+                        help="runs of SAM (default min(runs, 50)); 0 skips SAM")
+    parser.add_argument("--sam-steps", type=int, default=8, help="epochs at which SAM is solved (default 8)")
+    parser.add_argument("--batch", type=int, default=100, help="filter runs per device per compiled batch")
+    parser.add_argument("--sam-batch", type=int, default=10, help="SAM runs per device per compiled batch")
+    parser.add_argument("--epochs", type=int, default=0, help="truncate the scenario to this many epochs (0: all)")
+    parser.add_argument("--linear-solver", choices=["auto", "chain", "dense"], default="auto",
+                        help="SAM linear solver (auto: the structured chain solver when available)")
+    parser.add_argument("--seed", type=int, default=0, help="base key seed")
+    parser.add_argument("--out", default="jaxsam-consistency", help="output folder")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _scenario(args):
+    from ..montecarlo.scenarios import make_scenario
+    kw = {}
+    if args.epochs:
+        kw = {"num_steps": args.epochs} if args.scenario == "csam" else {"max_epochs": args.epochs}
+    return make_scenario(args.scenario, **kw)
+
+
+def _rate(res, n):
+    if res.runs_timed > 0 and res.seconds > 0:
+        return res.runs_timed / res.seconds, "timed batches after the first (compile excluded)"
+    return n / res.compile_seconds, "single batch: includes compile"
+
+
+def run(args) -> int:
+    import jax
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import jaxsam  # noqa: F401
+    from ..montecarlo.chi2 import anees_bounds
+    from ..montecarlo.estimators import make_trial_fn
+    from ..montecarlo.metrics import consistency_summary, fraction_inside
+    from ..montecarlo.runner import monte_carlo
+    from ..montecarlo.sam import default_linear_solver
+
+    if args.runs < 1:
+        raise SystemExit("jaxsam consistency: --runs must be >= 1")
+    out = out_dir(args.out)
+    sc = _scenario(args)
+    L = sc.layout
+    K = L.num_epochs
+    log(f"consistency: scenario {sc.name}: {K} epochs ({(K - 1) * L.dt:.1f} s), {L.num_landmarks} landmarks, "
+        f"{L.obs_pose.size} observations, {jax.device_count()} device(s), {jax.process_count()} process(es)")
+    key = jax.random.PRNGKey(args.seed)
+    t_filter = np.arange(1, K) * L.dt
+    results, metrics = {}, {}
+    for est in ("ekf", "fej"):
+        res = monte_carlo(make_trial_fn(sc, est), key, args.runs, batch_per_device=args.batch,
+                          progress=not args.no_progress, desc=est)
+        rate, how = _rate(res, args.runs)
+        s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
+        results[est] = (res, s)
+        nis = float(np.sum(res["nis"]) / max(np.sum(res["nis_dof"]), 1))
+        metrics[est] = dict(
+            anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
+            fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
+            anees_pose_max=float(np.max(s["anees_pose"])),
+            anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
+            fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
+            ate=float(np.mean(res["ate"])), rpe_trans=float(np.mean(res["rpe_trans"])),
+            rpe_rot=float(np.mean(res["rpe_rot"])), nis_per_dof=nis, runs_per_s=rate, runs_per_s_note=how,
+            num_runs=args.runs, steps_evaluated=K - 1, compile_seconds=res.compile_seconds,
+            seconds=res.seconds, sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
+            rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
+        log(f"{est}: ANEES pose final {s['anees_pose_final']:.2f} (95% bounds {s['bounds_pose'][0]:.2f}-"
+            f"{s['bounds_pose'][1]:.2f}), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% of steps, "
+            f"ATE {metrics[est]['ate']:.3f} m, {rate:.1f} runs/s")
+
+    n_sam = min(args.runs, 50) if args.sam_runs is None else args.sam_runs
+    epochs = np.unique(np.round(np.linspace(1, K - 1, args.sam_steps + 1)[1:]).astype(int))
+    if n_sam > 0:
+        ls = default_linear_solver(L, args.linear_solver)
+        res = monte_carlo(make_trial_fn(sc, "sam", epochs=epochs, linear_solver=ls), key, n_sam,
+                          batch_per_device=args.sam_batch, progress=not args.no_progress, desc="sam")
+        rate, how = _rate(res, n_sam)
+        s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
+        results["sam"] = (res, s)
+        metrics["sam"] = dict(
+            anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
+            fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
+            anees_pose_max=float(np.max(s["anees_pose"])),
+            anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
+            fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
+            ate=float(np.mean(res["ate"])), ate_smoothed=float(np.mean(res["ate_smoothed"])),
+            rpe_trans=float(np.mean(res["rpe_trans"])), rpe_rot=float(np.mean(res["rpe_rot"])),
+            runs_per_s=rate, runs_per_s_note=how, solves_per_s=rate * len(epochs), num_runs=n_sam,
+            epochs_evaluated=epochs, steps_evaluated=int(len(epochs)), linear_solver=type(ls).__name__,
+            converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])),
+            compile_seconds=res.compile_seconds, seconds=res.seconds,
+            sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
+            rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
+        log(f"sam: ANEES pose final {s['anees_pose_final']:.2f} (bounds {s['bounds_pose'][0]:.2f}-"
+            f"{s['bounds_pose'][1]:.2f}, {n_sam} runs), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% "
+            f"of {len(epochs)} epochs, ATE {metrics['sam']['ate']:.3f} m, {rate:.2f} runs/s")
+        # the filters at the same epochs and with SAM's number of runs, for a like-for-like view
+        lo_s, hi_s = anees_bounds(n_sam, 3)
+        for est in ("ekf", "fej"):
+            a = np.mean(results[est][0]["nees_pose"][:n_sam][:, epochs - 1], 0)
+            metrics[est]["fraction_inside_at_sam_epochs_same_runs"] = fraction_inside(a, lo_s, hi_s)
+            metrics[est]["anees_pose_at_sam_epochs_same_runs"] = a
+
+    metrics["scenario"] = dict(name=sc.name, num_epochs=K, dt=L.dt, num_landmarks=L.num_landmarks,
+                               num_observations=int(L.obs_pose.size), config=sc.info["config"],
+                               devices=jax.device_count(), processes=jax.process_count(), seed=args.seed)
+    if jax.process_index() != 0:
+        return 0
+
+    colors = dict(ekf="tab:red", fej="tab:blue", sam="tab:green")
+    labels = dict(ekf="EKF", fej="FEJ-EKF", sam="SAM (data up to k)")
+    for kind, dof, fname in (("pose", 3, "nees_pose.png"), ("landmarks", 2, "nees_landmarks.png")):
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for est, (res, s) in results.items():
+            a = s[f"anees_{kind}"]
+            t = t_filter if est != "sam" else epochs * L.dt
+            if est == "sam":
+                ax.plot(t, a, "o-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs", ms=5)
+            else:
+                ax.plot(t, a, "-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs", lw=1.2)
+        shown = set()
+        for est, (res, s) in results.items():
+            n = s["num_runs"]
+            if n in shown:
+                continue
+            shown.add(n)
+            lo, hi = s[f"bounds_{kind}"]
+            ls_ = "--" if est != "sam" else ":"
+            ax.axhline(hi, color="k", ls=ls_, lw=0.8, label=f"95% bounds, {n} runs")
+            ax.axhline(lo, color="k", ls=ls_, lw=0.8)
+        ax.axhline(dof, color="0.5", lw=0.6)
+        ax.set_yscale("log")
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(f"ANEES {kind} ({dof} dof)")
+        ax.set_title(f"{sc.name}: {kind} ANEES over time")
+        ax.legend(fontsize=8, loc="upper left")
+        ax.grid(alpha=0.3, which="both")
+        save_figure(fig, out / fname)
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for est, (res, s) in results.items():
+        t = t_filter if est != "sam" else epochs * L.dt
+        sig = np.rad2deg(np.mean(res["sigma_heading"], 0))
+        err = np.rad2deg(np.sqrt(np.mean(res["heading_err"] ** 2, 0)))
+        mk = "o" if est == "sam" else None
+        ax.plot(t, sig, "-", color=colors[est], marker=mk, label=f"{labels[est]}: reported sigma")
+        ax.plot(t, err, ":", color=colors[est], marker=mk, label=f"{labels[est]}: RMS error")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("heading (deg)")
+    ax.set_title(f"{sc.name}: heading uncertainty vs actual error")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, out / "heading.png")
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(6, 5))
+    tr = np.asarray(sc.info["truth"])
+    ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1, label="true path")
+    lm = np.asarray(sc.info["landmarks"])
+    ax.plot(lm[:, 0], lm[:, 1], "b^", ms=5, label="landmarks (observed)")
+    ax.set_aspect("equal")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{sc.name}: {K} epochs, {L.num_landmarks} landmarks")
+    save_figure(fig, out / "scenario.png")
+    plt.close(fig)
+
+    write_json(out / "metrics.json", metrics)
+    log(f"consistency: wrote {out}/metrics.json and 4 figures")
+    return 0
+
+
+def main(argv=None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="consistency", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))

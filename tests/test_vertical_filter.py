@@ -163,6 +163,7 @@ def test_linear_special_case_equals_exact_kalman_filter(setup):
     assert not np.asarray(out.flags.gated).any()
 
 
+@pytest.mark.slow
 def test_nll_gradient_wrt_log_sigmas_matches_finite_differences(setup):
     vehicle, prior = setup["vehicle"], setup["prior"]
     truth, inputs = setup["runs"]["flat"]

@@ -1,0 +1,77 @@
+"""The vertical-problem simulator against the model's closed forms, and the experiment."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsam import vertical as V
+from jaxsam.simulation import terrain as T
+from jaxsam.simulation import vertical as SV
+from jaxsam.vertical import _model as M
+
+
+@pytest.fixture(scope="module")
+def drive():
+    vehicle = V.Vehicle()
+    cfg = SV.DriveConfig(duration=30.0)
+    sim = jax.jit(lambda k: SV.simulate_drive(k, T.corridor(), vehicle, cfg))
+    return vehicle, cfg, sim(jax.random.PRNGKey(5)), sim(jax.random.PRNGKey(6)), sim
+
+
+def test_truth_satisfies_eq22_and_eq23(drive):
+    vehicle, cfg, (truth, inputs), _, _ = drive
+    xt = SV.truth_states(truth)
+    b = vehicle.wheel_dist
+    # eq. 23 holds exactly for the true contacts
+    np.testing.assert_allclose(truth.z_rear - truth.z_front,
+                               b * jnp.sin(truth.theta_r - truth.theta_s), atol=1e-9)
+    np.testing.assert_allclose(jnp.hypot(truth.x_front - truth.x_rear,
+                                         truth.z_front - truth.z_rear), b, atol=1e-9)
+    # eq. 22 at the true state gives [range, 0, 0] (eq. 17 is first order: < 1 mm)
+    for i in range(vehicle.n_lasers):
+        l = jax.vmap(lambda x: M.laser_vector(vehicle, x[0], x[2], x[M.i_d(i)], x[M.i_h(i)], i))(xt)
+        np.testing.assert_allclose(l[:, 0], truth.ranges[:, i], atol=1e-3)
+        np.testing.assert_allclose(l[:, 2], 0.0, atol=1e-3)
+        # the hit is on the terrain
+        np.testing.assert_allclose(truth.hit_z[:, i],
+                                   SV.ground_height_along(T.corridor(), truth.hit_x[:, i], cfg.y),
+                                   atol=1e-6)
+    # the drive climbs the corridor: pitch goes negative (uphill) by about the slopes
+    assert float(jnp.min(truth.alpha)) < -2.0 * M.DEG
+
+
+def test_sensor_noise_statistics_and_seeding(drive):
+    vehicle, cfg, (truth, inputs), (truth2, inputs2), sim = drive
+    noise = SV.SensorNoise()
+    r_err = np.asarray(inputs.ranges - truth.ranges).ravel()
+    assert np.std(r_err) == pytest.approx(noise.range, rel=0.1)
+    moving = np.asarray(inputs.dx) > 0
+    imu_err = np.asarray(inputs.imu_pitch - truth.theta_r)
+    assert np.mean(imu_err) == pytest.approx(float(truth.bias), abs=0.1 * M.DEG)
+    assert np.std(imu_err[moving]) == pytest.approx(noise.imu, rel=0.1)
+    assert np.std(imu_err[~moving]) == pytest.approx(noise.imu_rest, rel=0.25)
+    assert np.std(np.asarray(inputs.gyro_rate - truth.omega_r)) == pytest.approx(noise.gyro, rel=0.1)
+    np.testing.assert_allclose(jnp.sum(inputs.dx), truth.x_front[-1] - truth.x_init, atol=0.05)
+    assert not np.allclose(inputs.ranges, inputs2.ranges)
+    again = sim(jax.random.PRNGKey(5))[1]
+    np.testing.assert_array_equal(np.asarray(again.ranges), np.asarray(inputs.ranges))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario", ["corridor", "curb"])
+def test_experiment_writes_metrics_and_figures(tmp_path, scenario):
+    from jaxsam.cli import main
+    out = tmp_path / scenario
+    assert main(["vertical", "--scenario", scenario, "--runs", "2", "--duration", "8",
+                 "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for k in ("ground_rmse_ekf", "ground_rmse_flat", "ground_rmse_imu", "pitch_rmse_ekf",
+              "pitch_rmse_imu", "anees", "anees_bounds"):
+        assert k in m, k
+    assert len(m["anees_bounds"]) == 2 and m["anees_bounds"][0] < 1.0 < m["anees_bounds"][1]
+    assert m["pitch_rmse_ekf"] < m["pitch_rmse_imu"]
+    for f in ("fig16_pitch.png", "fig17_ground_profile.png", "anees.png"):
+        assert (out / f).stat().st_size > 10_000

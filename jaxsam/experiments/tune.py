@@ -1,0 +1,281 @@
+"""``jaxsam tune``: fit noise sigmas by gradient, through the SAM solve and through the EKF.
+
+1. C-SAM, loss (b) (Laplace marginal likelihood, implicit gradient through the solve): a
+   batch of simulated two-vehicle runs without the bad-slip episode (the model is then
+   correctly specified); every sigma starts 3x off (x3 / x1/3 alternately); BFGS.
+2. Gradient checks on one run at the initial sigmas: the implicit gradient against central
+   finite differences (losses a and b) and against differentiation through unrolled
+   Gauss-Newton iterations; timing of one gradient against one forward solve.
+3. Loss (c), the vertical EKF's innovation NLL (:mod:`jaxsam.vertical`) on simulated
+   drives over the corridor: the filter's sigmas that have a simulated truth (``range``,
+   ``imu``, ``gyro``, ``body``) start 3x off; the rest stay at their defaults.
+
+Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+
+import numpy as np
+
+SAM_FACTORS = (3.0, 1.0 / 3.0, 3.0, 1.0 / 3.0, 3.0)
+SIGMA_NAMES = ("sigma_v", "sigma_vlat", "sigma_omega", "sigma_r", "sigma_beta")
+
+
+def add_arguments(parser):
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--runs", type=int, default=8, help="simulated C-SAM runs in the batch")
+    parser.add_argument("--num-steps", type=int, default=100, help="poses per vehicle")
+    parser.add_argument("--num-landmarks", type=int, default=24)
+    parser.add_argument("--max-steps", type=int, default=60, help="optimiser steps at most")
+    parser.add_argument("--ekf-runs", type=int, default=4, help="vertical EKF drives in the batch")
+    parser.add_argument("--ekf-duration", type=float, default=30.0, help="s per EKF drive")
+    parser.add_argument("--skip-ekf", action="store_true", help="skip loss (c)")
+    parser.add_argument("--unrolled-iters", type=int, default=30,
+                        help="Gauss-Newton iterations of the unrolled reference")
+    parser.add_argument("--fd-step", type=float, default=1e-5, help="central-difference step in log sigma")
+    parser.add_argument("--timing-reps", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def _atomic_write(path, text_or_fn):
+    d = os.path.dirname(path)
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
+    os.close(fd)
+    try:
+        if callable(text_or_fn):
+            text_or_fn(tmp)
+        else:
+            with open(tmp, "w") as f:
+                f.write(text_or_fn)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _flat(p):
+    import jax
+    return np.array([float(x) for x in jax.tree.leaves(p)])
+
+
+def _fd_check(f, g, p, h):
+    """Max over components of |g - fd| / |fd| for central differences of ``f`` at ``p``."""
+    import jax
+    leaves, tree = jax.tree.flatten(p)
+    gl = np.array([float(x) for x in jax.tree.leaves(g)])
+    fd = np.zeros(len(leaves))
+    for i in range(len(leaves)):
+        up = [x + (h if j == i else 0.0) for j, x in enumerate(leaves)]
+        dn = [x - (h if j == i else 0.0) for j, x in enumerate(leaves)]
+        fd[i] = (float(f(jax.tree.unflatten(tree, up))) - float(f(jax.tree.unflatten(tree, dn)))) / (2 * h)
+    rel = np.abs(gl - fd) / np.maximum(np.abs(fd), 1e-300)
+    return float(np.max(rel)), gl, fd
+
+
+def _time(fn, reps):
+    import jax
+    jax.block_until_ready(fn())
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t)
+    return float(np.min(ts))
+
+
+def run_sam(args, log):
+    import jax
+    import jax.numpy as jnp
+
+    from ..horizontal.csam import NoiseParams, joint_problem
+    from ..horizontal.solver import solve
+    from ..simulation.two_vehicles import Scenario, make_layout, simulate
+    from ..tuning import (csam_laplace_loss, csam_supervised_loss, implicit_solve, log_noise,
+                          noise_from_log, trajectory_error, tune, unrolled_gauss_newton)
+
+    sc = Scenario(num_steps=args.num_steps, num_landmarks=args.num_landmarks, slip_vehicle=-1,
+                  seed=args.seed)
+    layout = make_layout(sc)
+    keys = jax.random.split(jax.random.PRNGKey(args.seed + 1), args.runs)
+    data = jax.jit(jax.vmap(lambda k: simulate(k, sc, layout)))(keys)
+    true = NoiseParams.from_scenario(sc)
+    init = NoiseParams(*(s * f for s, f in zip(true, SAM_FACTORS)))
+    p0 = log_noise(init)
+    loss_b = csam_laplace_loss(sc, layout)
+    loss_a = csam_supervised_loss(sc, layout)
+    run0 = jax.tree.map(lambda x: x[0], data)
+
+    # --- gradient checks (one run, initial sigmas)
+    checks = {}
+    for name, loss in (("laplace", loss_b), ("supervised", loss_a)):
+        f = jax.jit(lambda p, loss=loss: loss(p, run0))
+        g = jax.jit(jax.grad(lambda p, loss=loss: loss(p, run0)))(p0)
+        err, gl, fd = _fd_check(f, g, p0, args.fd_step)
+        checks[name] = {"grad": gl.tolist(), "fd": fd.tolist(), "max_rel_error": err}
+        log(f"tune: grad check loss {name}: max rel error vs central FD {err:.2e}")
+
+    def traj_implicit(p):
+        cp = joint_problem(sc, layout, run0, noise_from_log(p))
+        return trajectory_error(cp, implicit_solve(cp.problem, cp.init).values, run0.truth_world)
+
+    def traj_unrolled(p):
+        cp = joint_problem(sc, layout, run0, noise_from_log(p))
+        v = unrolled_gauss_newton(cp.problem, cp.init, args.unrolled_iters)
+        return trajectory_error(cp, v, run0.truth_world)
+
+    gi = _flat(jax.jit(jax.grad(traj_implicit))(p0))
+    gu = _flat(jax.jit(jax.grad(traj_unrolled))(p0))
+    unrolled_err = float(np.max(np.abs(gi - gu) / np.maximum(np.abs(gu), 1e-300)))
+    log(f"tune: implicit vs unrolled ({args.unrolled_iters} GN iterations) gradient: max rel error {unrolled_err:.2e}")
+
+    # --- timing: one gradient vs one forward solve (after compile)
+    f_loss = jax.jit(lambda p: loss_b(p, run0))
+    vg_loss = jax.jit(jax.value_and_grad(lambda p: loss_b(p, run0)))
+    cp0 = joint_problem(sc, layout, run0, init)
+    t_solve_bare = _time(lambda: solve(cp0.problem, cp0.init).values, args.timing_reps)
+    t_loss = _time(lambda: f_loss(p0), args.timing_reps)
+    t_grad = _time(lambda: vg_loss(p0), args.timing_reps)
+    log(f"tune: forward loss (solve + Laplace terms) {t_loss * 1e3:.1f} ms, value+gradient "
+        f"{t_grad * 1e3:.1f} ms (ratio {t_grad / t_loss:.2f}); bare LM solve {t_solve_bare * 1e3:.1f} ms")
+
+    # --- the fit
+    log(f"tune: fitting loss (b) on {args.runs} runs of {args.num_steps} steps, start {SAM_FACTORS} x true")
+    res = tune(loss_b, p0, data, max_steps=args.max_steps, print_fn=log, names=SIGMA_NAMES)
+    fitted = noise_from_log(res.params)
+    rel = np.abs(_flat(fitted) / _flat(true) - 1.0)
+    hist = np.exp(np.stack([_flat(h) for h in res.history])) / _flat(true)[None]
+    log(f"tune: fitted / true = {np.array2string(_flat(fitted) / _flat(true), precision=4)}; "
+        f"max relative error {rel.max():.3f}")
+    return {
+        "true": dict(zip(SIGMA_NAMES, _flat(true).tolist())),
+        "initial": dict(zip(SIGMA_NAMES, _flat(init).tolist())),
+        "fitted": dict(zip(SIGMA_NAMES, _flat(fitted).tolist())),
+        "relative_error": dict(zip(SIGMA_NAMES, rel.tolist())),
+        "max_relative_error": float(rel.max()),
+        "loss_history": res.losses.tolist(),
+        "num_steps": res.num_steps, "converged": bool(res.converged), "seconds": res.seconds,
+        "grad_checks": checks, "grad_vs_unrolled_max_rel_error": unrolled_err,
+        "time_forward_s": t_loss, "time_value_and_grad_s": t_grad, "time_bare_solve_s": t_solve_bare,
+        "grad_time_over_solve_time": t_grad / t_loss,
+        "num_runs": args.runs, "num_poses_per_vehicle": args.num_steps,
+    }, hist
+
+
+def run_ekf(args, log):
+    import jax
+    import jax.numpy as jnp
+
+    from .. import vertical as V
+    from ..simulation import terrain as tr
+    from ..simulation.vertical import DriveConfig, SensorNoise, simulate_drive
+    from ..tuning import tune
+    from ..tuning.ekf import VERTICAL_TRUE_FIELDS, vertical_nll_loss
+
+    vehicle = V.Vehicle()
+    terrain = tr.corridor()
+    drive = DriveConfig(duration=args.ekf_duration)
+    noise = SensorNoise()
+    sim = jax.jit(jax.vmap(lambda k: simulate_drive(k, terrain, vehicle, drive, noise)[1]))
+    inputs = sim(jax.random.split(jax.random.PRNGKey(args.seed + 7), args.ekf_runs))
+    prior = V.default_prior(vehicle, x_front=drive.x_start,
+                            z_front=float(tr.height_at(terrain, jnp.array([drive.x_start, drive.y]))))
+    cfg = V.config_for(jax.tree.map(lambda x: x[0], inputs), vehicle, prior)
+    loss = vertical_nll_loss(vehicle, prior, cfg)
+    true = {k: float(getattr(noise, k)) for k in VERTICAL_TRUE_FIELDS}
+    factors = dict(zip(VERTICAL_TRUE_FIELDS, (3.0, 1.0 / 3.0, 3.0, 1.0 / 3.0)))
+    init = {k: true[k] * factors[k] for k in VERTICAL_TRUE_FIELDS}
+    p0 = {k: jnp.log(jnp.asarray(v)) for k, v in init.items()}
+    run0 = jax.tree.map(lambda x: x[0], inputs)
+    f = jax.jit(lambda p: loss(p, run0))
+    g = jax.jit(jax.grad(lambda p: loss(p, run0)))(p0)
+    err, gl, fd = _fd_check(f, g, p0, args.fd_step)
+    log(f"tune: grad check loss (c) vertical EKF: max rel error vs central FD {err:.2e}")
+    log(f"tune: fitting loss (c) on {args.ekf_runs} drives of {args.ekf_duration:g} s")
+    res = tune(loss, p0, inputs, max_steps=args.max_steps, print_fn=log,
+               names=sorted(VERTICAL_TRUE_FIELDS))
+    fitted = {k: float(jnp.exp(res.params[k])) for k in VERTICAL_TRUE_FIELDS}
+    rel = {k: abs(fitted[k] / true[k] - 1.0) for k in VERTICAL_TRUE_FIELDS}
+    names = sorted(VERTICAL_TRUE_FIELDS)  # pytree (dict) leaf order
+    hist = np.exp(np.stack([_flat(h) for h in res.history])) / np.array([true[k] for k in names])[None]
+    log(f"tune: EKF fitted / true = " + ", ".join(f"{k} {fitted[k] / true[k]:.3f}" for k in names))
+    return {
+        "true": true, "initial": init, "fitted": fitted, "relative_error": rel,
+        "max_relative_error": float(max(rel.values())), "loss_history": res.losses.tolist(),
+        "num_steps": res.num_steps, "converged": bool(res.converged), "seconds": res.seconds,
+        "grad_check": {"grad": gl.tolist(), "fd": fd.tolist(), "max_rel_error": err,
+                       "order": names},
+        "held_at_default": [k for k in V.NoiseParams._fields if k not in VERTICAL_TRUE_FIELDS],
+        "num_runs": args.ekf_runs, "duration_s": args.ekf_duration,
+    }, (hist, names)
+
+
+def run(args) -> int:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    import jaxsam  # noqa: F401  (float64)
+
+    os.makedirs(args.out, exist_ok=True)
+
+    def log(msg):
+        print(msg, flush=True)
+
+    sam, sam_hist = run_sam(args, log)
+    metrics = {
+        "true": sam["true"], "initial": sam["initial"], "fitted": sam["fitted"],
+        "max_relative_error": sam["max_relative_error"],
+        "grad_vs_fd_max_rel_error": max(c["max_rel_error"] for c in sam["grad_checks"].values()),
+        "grad_vs_unrolled_max_rel_error": sam["grad_vs_unrolled_max_rel_error"],
+        "grad_time_over_solve_time": sam["grad_time_over_solve_time"],
+        "sam": sam,
+    }
+    ekf_hist = None
+    if not args.skip_ekf:
+        ekf, ekf_hist = run_ekf(args, log)
+        metrics["ekf"] = ekf
+        metrics["ekf_max_relative_error"] = ekf["max_relative_error"]
+        metrics["ekf_grad_vs_fd_max_rel_error"] = ekf["grad_check"]["max_rel_error"]
+
+    ncol = 1 if ekf_hist is None else 2
+    fig, axes = plt.subplots(1, ncol, figsize=(6.5 * ncol, 4.2), squeeze=False)
+    ax = axes[0, 0]
+    for i, n in enumerate(SIGMA_NAMES):
+        ax.plot(sam_hist[:, i], marker=".", label=n)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.axhspan(0.9, 1.1, color="0.85", zorder=0, label="±10%")
+    ax.set_yscale("log")
+    ax.set_xlabel("BFGS iteration")
+    ax.set_ylabel("sigma / true")
+    ax.set_title(f"C-SAM, Laplace NLL (b), {args.runs} runs")
+    ax.legend(fontsize=8)
+    if ekf_hist is not None:
+        hist, names = ekf_hist
+        ax = axes[0, 1]
+        for i, n in enumerate(names):
+            ax.plot(hist[:, i], marker=".", label=n)
+        ax.axhline(1.0, color="k", lw=0.8)
+        ax.axhspan(0.85, 1.15, color="0.85", zorder=0, label="±15%")
+        ax.set_yscale("log")
+        ax.set_xlabel("BFGS iteration")
+        ax.set_ylabel("sigma / true")
+        ax.set_title(f"vertical EKF, innovation NLL (c), {args.ekf_runs} drives")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    _atomic_write(os.path.join(args.out, "params.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
+    plt.close(fig)
+    _atomic_write(os.path.join(args.out, "metrics.json"), json.dumps(metrics, indent=2))
+    log(f"tune: wrote {args.out}/metrics.json and params.png")
+    return 0
+
+
+def main(argv=None) -> int:
+    import argparse
+    p = argparse.ArgumentParser(prog="jaxsam tune", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))

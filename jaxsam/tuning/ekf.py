@@ -1,0 +1,53 @@
+"""Loss (c): the innovation negative log-likelihood of the vertical EKF (paper section IV.B-C).
+
+The filter is :func:`jaxsam.vertical.vertical_filter` (one ``lax.scan``); its innovation
+NLL ``sum_k 0.5 (nu' S^-1 nu + log det 2 pi S)`` is a smooth function of the noise
+parameters for fixed gating decisions, and reverse mode goes straight through the scan
+(no implicit differentiation needed: a filter has no inner optimisation).
+
+Only some of the filter's noise parameters have a simulated truth
+(:class:`jaxsam.simulation.vertical.SensorNoise`: ``range``, ``imu``, ``gyro``, ``body``);
+the others (model-error terms: grid, wheel, slope, ...) have none, so :func:`vertical_nll_loss`
+tunes a chosen subset and holds the rest.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..vertical import NoiseParams as VerticalNoise
+from ..vertical import vertical_filter
+
+__all__ = ["VERTICAL_TRUE_FIELDS", "vertical_nll_loss", "vertical_params"]
+
+#: filter parameters with a simulated counterpart of the same name in ``SensorNoise``
+VERTICAL_TRUE_FIELDS = ("range", "imu", "gyro", "body")
+
+
+def vertical_params(log_params: dict, fixed: VerticalNoise | None = None) -> VerticalNoise:
+    """Filter :class:`~jaxsam.vertical.NoiseParams` with ``exp(log_params[name])`` replacing
+    the named fields of ``fixed`` (default: the filter's defaults).
+
+    Raises:
+        ValueError: an unknown field name.
+    """
+    fixed = VerticalNoise() if fixed is None else fixed
+    bad = [k for k in log_params if k not in VerticalNoise._fields]
+    if bad:
+        raise ValueError(f"vertical_params: unknown noise parameter(s) {bad}; "
+                         f"known: {VerticalNoise._fields}")
+    return fixed._replace(**{k: jnp.exp(v) for k, v in log_params.items()})
+
+
+def vertical_nll_loss(vehicle, prior=None, config=None, fixed: VerticalNoise | None = None):
+    """``loss(log_params: dict name -> log sigma, inputs) -> NLL per step`` of the vertical EKF.
+
+    ``inputs`` is one run's :class:`~jaxsam.vertical.FilterInputs` (a batch for
+    :func:`jaxsam.tuning.tune` has a leading axis on every leaf).
+    """
+
+    def loss(log_params, inputs):
+        out = vertical_filter(vertical_params(log_params, fixed), inputs, vehicle, prior, config)
+        return out.nll / inputs.dx.shape[0]
+
+    return loss

@@ -1,0 +1,119 @@
+"""``tune``: fit noise parameters by gradient on a batch of runs (optimistix minimiser).
+
+The objective is the mean over the batch of ``loss(params, run)``, with ``params`` any
+pytree of unconstrained floats (normally ``log sigma``) and ``data`` a pytree whose leaves
+have a leading batch axis (``jax.vmap`` of a simulator). The gradient goes through
+whatever the loss does: the SAM solve by implicit differentiation
+(:func:`jaxsam.tuning.implicit_solve`), or an EKF ``lax.scan`` by plain reverse mode.
+
+The optimiser is stepped by hand (``solver.init`` / ``step`` / ``terminate``, each step one
+jit-compiled call), so progress is printed and the parameters are recorded per iteration.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+
+__all__ = ["TuneResult", "tune", "batch_loss"]
+
+
+class TuneResult(NamedTuple):
+    """Result of :func:`tune`.
+
+    Attributes:
+        params: the fitted parameters (same pytree as ``params0``).
+        history: list of parameter pytrees, one per iteration (``history[0] = params0``).
+        losses: ``(len(history),)`` objective at each recorded iteration (numpy).
+        num_steps: optimiser steps taken.
+        converged: whether the optimiser's termination test passed.
+        seconds: wall time of the optimisation (s), compile included.
+    """
+
+    params: object
+    history: list
+    losses: np.ndarray
+    num_steps: int
+    converged: bool
+    seconds: float
+
+
+def batch_loss(loss: Callable, params, data):
+    """``mean_b loss(params, data[b])`` with ``loss`` vmapped over the leading batch axis."""
+    return jnp.mean(jax.vmap(loss, in_axes=(None, 0))(params, data))
+
+
+def _check(params0, data):
+    leaves = jax.tree.leaves(params0)
+    if not leaves:
+        raise ValueError("tune: params0 has no array leaves")
+    for x in leaves:
+        a = np.asarray(x)
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"tune: params0 leaves must be floats, got {a.dtype}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"tune: params0 has a non-finite value {a} (log sigma of a sigma <= 0?)")
+    sizes = {np.shape(x)[0] if np.ndim(x) else None for x in jax.tree.leaves(data)}
+    if None in sizes or len(sizes) != 1:
+        raise ValueError(f"tune: every data leaf needs the same leading batch axis, got sizes {sizes}")
+
+
+def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
+         verbose: bool = True, print_fn: Callable = print, names=None) -> TuneResult:
+    """Minimise ``mean_b loss(params, data[b])`` from ``params0`` with an optimistix minimiser.
+
+    Args:
+        loss: ``loss(params, run) -> scalar``, differentiable in ``params`` (e.g.
+            :func:`jaxsam.tuning.csam_laplace_loss`).
+        params0: initial parameters (pytree of float arrays; ``log sigma``).
+        data: a batch of runs (leaves with a leading batch axis).
+        solver: an ``optx.AbstractMinimiser`` (default ``optx.BFGS(rtol=1e-6, atol=1e-8)``).
+        max_steps: optimiser steps at most.
+        verbose: print one line per step (loss, parameters) with ``print_fn``.
+        names: labels for the flattened parameters in the progress lines.
+
+    Raises:
+        ValueError: non-float or non-finite ``params0``, or data without a common batch axis.
+    """
+    _check(params0, data)
+    solver = optx.BFGS(rtol=1e-6, atol=1e-8) if solver is None else solver
+    params0 = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.float64), params0)
+
+    def fn(y, args):
+        return batch_loss(loss, y, args), None
+
+    options, tags = {}, frozenset()
+    f_struct = jax.ShapeDtypeStruct((), jnp.float64)
+    step = eqx.filter_jit(lambda y, state, args: solver.step(fn, y, args, options, state, tags))
+    term = eqx.filter_jit(lambda y, state, args: solver.terminate(fn, y, args, options, state, tags))
+    value = eqx.filter_jit(lambda y, args: fn(y, args)[0])
+    t0 = time.perf_counter()
+    state = solver.init(fn, params0, data, options, f_struct, None, tags)
+    y = params0
+    history, losses = [params0], [float(value(params0, data))]
+    flat = lambda p: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(p)])  # noqa: E731
+    if verbose:
+        print_fn(f"tune: step 0 loss {losses[0]:.6g} params {np.array2string(flat(y), precision=4)}")
+    done, n = False, 0
+    while n < max_steps:
+        y, state, _ = step(y, state, data)
+        n += 1
+        done, result = term(y, state, data)
+        done = bool(done)
+        # ``y`` is the last accepted point; the loss there is in the state
+        f = float(state.f_info.f) if hasattr(state, "f_info") else float(value(y, data))
+        history.append(y)
+        losses.append(f)
+        if verbose:
+            names_txt = "" if names is None else " (" + ", ".join(names) + ")"
+            print_fn(f"tune: step {n} loss {f:.8g} params{names_txt} {np.array2string(flat(y), precision=4)}"
+                     f" {time.perf_counter() - t0:.1f}s")
+        if done:
+            break
+    return TuneResult(y, history, np.asarray(losses), n, done, time.perf_counter() - t0)

@@ -128,8 +128,10 @@ def run_sam(args, log):
         v = unrolled_gauss_newton(cp.problem, cp.init, args.unrolled_iters)
         return trajectory_error(cp, v, run0.truth_world)
 
-    gi = _flat(jax.jit(jax.grad(traj_implicit))(p0))
-    gu = _flat(jax.jit(jax.grad(traj_unrolled))(p0))
+    # at the true sigmas (GN converges at rate ~0.06 there; 3x off it needs hundreds of steps)
+    pt = log_noise(true)
+    gi = _flat(jax.jit(jax.grad(traj_implicit))(pt))
+    gu = _flat(jax.jit(jax.grad(traj_unrolled))(pt))
     unrolled_err = float(np.max(np.abs(gi - gu) / np.maximum(np.abs(gu), 1e-300)))
     log(f"tune: implicit vs unrolled ({args.unrolled_iters} GN iterations) gradient: max rel error {unrolled_err:.2e}")
 

@@ -245,3 +245,37 @@ def test_malformed_scans_do_not_crash(flat_run):
         G.scans_to_subgrids(jnp.asarray(poses), ranges[:1], MOUNTS, SPEC)
     with pytest.raises(ValueError, match="keep_box"):
         G.GridSpec(keep_box=(1.0, 2.0, -1.0, 1.0))
+
+
+def test_build_subgrids_equals_step_by_step_insertion():
+    rng = np.random.default_rng(5)
+    Tn, P = 40, 400
+    t = np.linspace(0, 6, Tn)
+    poses = np.stack([t, 0.3 * np.sin(t), 0.2 * np.sin(0.5 * t), np.zeros(Tn), np.zeros(Tn)], -1)
+    fwd = rng.uniform(0.5, 1.5, (Tn, P))
+    lat = rng.uniform(-1.5, 1.5, (Tn, P))
+    c, s = np.cos(poses[:, 2:3]), np.sin(poses[:, 2:3])
+    px = poses[:, :1] + c * fwd - s * lat
+    pts = np.stack([px, poses[:, 1:2] + s * fwd + c * lat,
+                    np.where((lat > 1.0) | (px > 3.0), 0.12, 0.0) + rng.normal(0, 0.01, (Tn, P))], -1)
+    valid = rng.random((Tn, P)) > 0.1
+    cls = rng.integers(0, 4, (Tn, P))
+    cost = rng.random((Tn, P))
+    spec = G.GridSpec(cell=0.1, nx=40, ny=60, x0=-1.0, y0=-3.0, keep_box=(-0.5, 1.0, -0.5, 0.5),
+                      max_grids=8)
+    fast = jax.jit(G.build_subgrids, static_argnums=5)(poses, pts, valid, cls, cost, spec)
+    gs, anchors, _ = G.assign_subgrids(poses, spec)
+    slow = G.empty_subgrids(spec)
+    slow = slow.__class__(**{**{f: getattr(slow, f) for f in slow.__dataclass_fields__},
+                             "anchor_index": anchors})
+    ins = jax.jit(G.insert_points, static_argnums=1)
+    for k in range(Tn):
+        a = poses[int(anchors[int(gs[k])])]
+        slow = ins(slow, spec, gs[k], a, poses[k], pts[k], valid[k], cls[k], cost[k])
+    assert int(np.asarray(anchors >= 0).sum()) >= 3
+    assert float(fast.step_votes.sum()) > 10
+    for f in ("count", "votes", "step_votes", "dropped", "anchor_index"):
+        np.testing.assert_array_equal(np.asarray(getattr(fast, f)), np.asarray(getattr(slow, f)))
+    for f in ("z_sum", "z_sq", "z_min", "z_max", "cost_sum"):
+        np.testing.assert_allclose(np.asarray(getattr(fast, f)), np.asarray(getattr(slow, f)),
+                                   atol=1e-12)

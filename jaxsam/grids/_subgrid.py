@@ -20,6 +20,8 @@ map is merged.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -185,70 +187,111 @@ def assign_subgrids(poses: Float[Array, "T 5"], spec: GridSpec
     return gs, anchors, over
 
 
-def insert_points(grids: SubGrids, spec: GridSpec, g: Int[Array, ""],
-                  anchor_pose: Float[Array, "5"], pose: Float[Array, "5"],
-                  points: Float[Array, "P 3"], valid: Bool[Array, "P"],
-                  point_class: Int[Array, "P"], point_cost: Float[Array, "P"],
-                  config: TraversabilityConfig = TraversabilityConfig()) -> SubGrids:
-    """Add one time step's labelled world points to sub-grid ``g`` (jit-able).
+class _Heights(NamedTuple):
+    """Height state of one sub-grid that the obstacle-ahead test reads (``(nx, ny)`` each)."""
 
-    ``anchor_pose`` is the grid's anchor and ``pose`` the vehicle's full pose (rows
-    ``[x, y, psi, z, pitch]``, as used to make ``points``). The obstacle-ahead test compares
-    each point with the grid as it was before this call.
-    """
+    count: Array
+    z_sum: Array
+    z_min: Array
+    z_max: Array
+
+
+def _empty_heights(spec: GridSpec) -> _Heights:
+    z = jnp.zeros((spec.nx, spec.ny))
+    return _Heights(z, z, jnp.full_like(z, jnp.inf), jnp.full_like(z, -jnp.inf))
+
+
+def _locate_and_test(h: _Heights, spec: GridSpec, config: TraversabilityConfig,
+                     anchor_pose, pose, points, valid):
+    """Cells of one step's points in the anchor frame and their obstacle-ahead test against
+    ``h`` (the grid before this step); returns the updated ``h`` and per-point
+    (i, j, inside, ok, height relative to the anchor, step hit)."""
     loc = se2_apply(anchor_pose[:3], points[:, :2], inverse=True)
     zr = points[:, 2] - anchor_pose[3]
     fi = jnp.floor((loc[:, 0] - spec.x0) / spec.cell)
     fj = jnp.floor((loc[:, 1] - spec.y0) / spec.cell)
-    ok = valid & jnp.isfinite(fi) & jnp.isfinite(fj)
+    ok = valid & jnp.isfinite(fi) & jnp.isfinite(fj) & jnp.isfinite(zr)
     inside = ok & (fi >= 0) & (fi < spec.nx) & (fj >= 0) & (fj < spec.ny)
     i = jnp.where(inside, fi, spec.nx).astype(jnp.int32)  # out of range -> dropped
     j = jnp.where(inside, fj, 0).astype(jnp.int32)
-    gg = jnp.broadcast_to(g, i.shape)
+    zr = jnp.where(inside, zr, 0.0)
 
     # Obstacle ahead: against this cell's stored heights and the cell behind (motion dir).
-    h = pose[2] - anchor_pose[2]
-    bi = jnp.floor((loc[:, 0] - spec.cell * jnp.cos(h) - spec.x0) / spec.cell)
-    bj = jnp.floor((loc[:, 1] - spec.cell * jnp.sin(h) - spec.y0) / spec.cell)
+    head = pose[2] - anchor_pose[2]
+    bi = jnp.floor((loc[:, 0] - spec.cell * jnp.cos(head) - spec.x0) / spec.cell)
+    bj = jnp.floor((loc[:, 1] - spec.cell * jnp.sin(head) - spec.y0) / spec.cell)
     b_in = inside & (bi >= 0) & (bi < spec.nx) & (bj >= 0) & (bj < spec.ny)
     bi = jnp.clip(jnp.where(b_in, bi, 0), 0, spec.nx - 1).astype(jnp.int32)
     bj = jnp.clip(jnp.where(b_in, bj, 0), 0, spec.ny - 1).astype(jnp.int32)
     ic = jnp.clip(i, 0, spec.nx - 1)
-    n_c = grids.count[gg, ic, j]
-    zr_safe = jnp.where(inside, zr, 0.0)
-    same = (n_c > 0) & ((zr_safe - grids.z_min[gg, ic, j] > config.step_height)
-                        | (grids.z_max[gg, ic, j] - zr_safe > config.step_height))
-    n_b = grids.count[gg, bi, bj]
-    mean_b = grids.z_sum[gg, bi, bj] / jnp.maximum(n_b, 1.0)
-    behind = b_in & (n_b > 0) & (jnp.abs(zr_safe - mean_b) > config.step_height)
-    step_hit = inside & (same | behind)
+    same = (h.count[ic, j] > 0) & ((zr - h.z_min[ic, j] > config.step_height)
+                                   | (h.z_max[ic, j] - zr > config.step_height))
+    n_b = h.count[bi, bj]
+    mean_b = h.z_sum[bi, bj] / jnp.maximum(n_b, 1.0)
+    behind = b_in & (n_b > 0) & (jnp.abs(zr - mean_b) > config.step_height)
+    hit = inside & (same | behind)
 
     w = inside.astype(float)
-    cls_onehot = jnp.stack([point_class == TRAVERSABLE, point_class == ROUGH,
-                            point_class == OBSTACLE], -1).astype(float) * w[:, None]
+    h = _Heights(h.count.at[i, j].add(w, mode="drop"),
+                 h.z_sum.at[i, j].add(zr * w, mode="drop"),
+                 h.z_min.at[i, j].min(jnp.where(inside, zr, jnp.inf), mode="drop"),
+                 h.z_max.at[i, j].max(jnp.where(inside, zr, -jnp.inf), mode="drop"))
+    return h, (i, j, inside, ok, zr, hit)
+
+
+def _accumulate(grids: SubGrids, g, i, j, inside, ok, zr, hit, point_class, point_cost):
+    """Scatter-add located points (any batch shape; ``g`` broadcast) into the stack."""
+    gg = jnp.broadcast_to(g, i.shape)
+    w = inside.astype(float)
+    onehot = jnp.stack([point_class == TRAVERSABLE, point_class == ROUGH,
+                        point_class == OBSTACLE], -1).astype(float) * w[..., None]
     at = lambda arr: arr.at[gg, i, j]
     return SubGrids(
         anchor_index=grids.anchor_index,
         count=at(grids.count).add(w, mode="drop"),
-        z_sum=at(grids.z_sum).add(zr_safe * w, mode="drop"),
-        z_sq=at(grids.z_sq).add(zr_safe * zr_safe * w, mode="drop"),
-        z_min=at(grids.z_min).min(jnp.where(inside, zr_safe, jnp.inf), mode="drop"),
-        z_max=at(grids.z_max).max(jnp.where(inside, zr_safe, -jnp.inf), mode="drop"),
-        votes=grids.votes.at[gg, i, j].add(cls_onehot, mode="drop"),
-        step_votes=at(grids.step_votes).add(step_hit.astype(float), mode="drop"),
+        z_sum=at(grids.z_sum).add(zr * w, mode="drop"),
+        z_sq=at(grids.z_sq).add(zr * zr * w, mode="drop"),
+        z_min=at(grids.z_min).min(jnp.where(inside, zr, jnp.inf), mode="drop"),
+        z_max=at(grids.z_max).max(jnp.where(inside, zr, -jnp.inf), mode="drop"),
+        votes=grids.votes.at[gg, i, j].add(onehot, mode="drop"),
+        step_votes=at(grids.step_votes).add(hit.astype(float), mode="drop"),
         cost_sum=at(grids.cost_sum).add(jnp.where(inside, point_cost, 0.0), mode="drop"),
         dropped=grids.dropped + jnp.sum(ok & ~inside),
         overflow=grids.overflow,
     )
 
 
+def insert_points(grids: SubGrids, spec: GridSpec, g: Int[Array, ""],
+                  anchor_pose: Float[Array, "5"], pose: Float[Array, "5"],
+                  points: Float[Array, "P 3"], valid: Bool[Array, "P"],
+                  point_class: Int[Array, "P"], point_cost: Float[Array, "P"],
+                  config: TraversabilityConfig = TraversabilityConfig()) -> SubGrids:
+    """Add one time step's labelled world points to sub-grid ``g`` (jit-able; the online
+    form of :func:`build_subgrids`).
+
+    ``anchor_pose`` is the grid's anchor and ``pose`` the vehicle's full pose (rows
+    ``[x, y, psi, z, pitch]``, as used to make ``points``). The obstacle-ahead test compares
+    each point with the grid as it was before this call.
+    """
+    h = _Heights(grids.count[g], grids.z_sum[g], grids.z_min[g], grids.z_max[g])
+    _, located = _locate_and_test(h, spec, config, anchor_pose, pose, points, valid)
+    return _accumulate(grids, g, *located, point_class, point_cost)
+
+
 def build_subgrids(poses: Float[Array, "T 5"], points: Float[Array, "T P 3"],
                    valid: Bool[Array, "T P"], point_class: Int[Array, "T P"],
                    point_cost: Float[Array, "T P"], spec: GridSpec = GridSpec(),
                    config: TraversabilityConfig = TraversabilityConfig()) -> SubGrids:
-    """Sub-grids of a whole run: :func:`assign_subgrids`, then :func:`insert_points` for each
-    time step in a ``lax.scan`` (the Fig. 10 loop). ``points`` of step ``t`` were made with
-    ``poses[t]`` (all lasers of the step stacked along ``P``)."""
+    """Sub-grids of a whole run (the Fig. 10 loop): :func:`assign_subgrids`, then every time
+    step's points go into its sub-grid with the obstacle-ahead test against what earlier
+    steps stored. ``points`` of step ``t`` were made with ``poses[t]`` (all lasers of the
+    step stacked along ``P``).
+
+    Same result as :func:`insert_points` step by step, computed faster: each step writes
+    only into the current grid, and grids are started in order, so the ``lax.scan`` carries
+    just the current grid's heights (reset when a new grid starts); the layers of all grids
+    are then accumulated in one batched scatter.
+    """
     poses = _check_poses(poses)
     T = poses.shape[0]
     points = jnp.asarray(points, dtype=float)
@@ -259,17 +302,23 @@ def build_subgrids(poses: Float[Array, "T 5"], points: Float[Array, "T P 3"],
         if jnp.shape(arr) != (T, P):
             raise ValueError(f"build_subgrids: {name} shape {jnp.shape(arr)}, expected ({T}, {P})")
     gs, anchors, over = assign_subgrids(poses, spec)
+    anchor_poses = poses[jnp.clip(anchors, 0)]
+    empty = _empty_heights(spec)
+
+    def step(carry, xs):
+        h, g_prev = carry
+        g, pose, pts, v = xs
+        fresh = g != g_prev
+        h = jax.tree_util.tree_map(lambda a, e: jnp.where(fresh, e, a), h, empty)
+        h, located = _locate_and_test(h, spec, config, anchor_poses[g], pose, pts, v)
+        return (h, g), located
+
+    _, located = jax.lax.scan(step, (empty, jnp.array(-1)),
+                              (gs, poses, points, jnp.asarray(valid, bool)))
     grids = empty_subgrids(spec)
     grids = eqx.tree_at(lambda s: (s.anchor_index, s.overflow), grids, (anchors, over))
-    anchor_poses = poses[jnp.clip(anchors, 0)]
-
-    def step(gr, xs):
-        g, pose, pts, v, c, k = xs
-        return insert_points(gr, spec, g, anchor_poses[g], pose, pts, v, c, k, config), None
-
-    grids, _ = jax.lax.scan(step, grids, (gs, poses, points, jnp.asarray(valid, bool),
-                                          jnp.asarray(point_class), jnp.asarray(point_cost, float)))
-    return grids
+    return _accumulate(grids, gs[:, None], *located, jnp.asarray(point_class),
+                       jnp.asarray(point_cost, float))
 
 
 def traversability(count, votes, step_votes, cost_sum,

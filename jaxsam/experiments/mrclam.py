@@ -23,7 +23,8 @@ Pipeline (every choice is also written to ``metrics.json`` under ``"setup"``):
    ``sigma_vlat``, ``sigma_omega`` are the RMS differences between the equivalent controls of
    the ground truth and of the odometry over keyframe intervals; ``sigma_r``, ``sigma_beta``
    the RMS range and bearing residuals of the landmark measurements against the ground
-   truth. RMS values are taken after dropping samples beyond 5 robust sigmas. A robot without
+   truth. RMS values are taken after dropping samples beyond 5 robust sigmas, with floors
+   (1 mm/s, 1 mrad/s, 1 mm, 0.1 mrad) so noise-free logs stay well posed. A robot without
    ground truth uses the pooled figures of the others; with no ground truth at all the
    figures come from the residuals of a first solve (variance-component scaling).
 4. **Outliers.** After a first solve, measurements with chi2 above the 0.999 quantile of
@@ -57,7 +58,8 @@ from ..horizontal.csam import NoiseParams
 from ..horizontal.linear import DenseCholesky
 from ..horizontal.motion import body_increment, motion_covariance, predict
 from ..horizontal.observation import cartesian_observation, observation_covariance, observe_point
-from ..horizontal.solver import LevenbergMarquardt, solve
+from ..horizontal.problem import check_values
+from ..horizontal.solver import LevenbergMarquardt, _solve_jit, solve
 from ..horizontal.team import (TeamMeasurements, anchors_from_landmarks, equivalent_control,
                                integrate_controls, measurement_chi2, pad_problem, team_problem,
                                umeyama_se2)
@@ -312,6 +314,9 @@ def _robust_rms(d):
     return float(np.sqrt(np.mean(d[keep] ** 2)))
 
 
+_SIGMA_FLOOR = {"v": 1e-3, "vlat": 1e-3, "omega": 1e-3, "r": 1e-3, "beta": 1e-4}
+
+
 def estimate_noise(ds: MrclamDataset, P: Prepared, train_fraction: float):
     """Per-robot :class:`NoiseParams` from the ground truth of each robot's training portion.
 
@@ -322,7 +327,7 @@ def estimate_noise(ds: MrclamDataset, P: Prepared, train_fraction: float):
     lm_truth = ds.landmark_truth
     for ri, r in enumerate(ds.robots):
         kt = P["kf_t"][ri]
-        ntr = max(2, int(round(train_fraction * len(kt))))
+        ntr = min(len(kt), max(8, int(round(train_fraction * len(kt)))))
         t_train = kt[ntr - 1]
         G = groundtruth_at(r.groundtruth, kt[:ntr])
         d = {}
@@ -342,6 +347,19 @@ def estimate_noise(ds: MrclamDataset, P: Prepared, train_fraction: float):
         per[r.subject] = {k: _robust_rms(v) for k, v in d.items()}
         for k, v in d.items():
             pooled[k].append(v)
+    # rendezvous: observed robot's centre from both ground truths at the measurement time
+    dr, db = [], []
+    for ri, r in enumerate(ds.robots):
+        t_train = P["kf_t"][ri][min(len(P["kf_t"][ri]) - 1, max(7, int(round(train_fraction * len(P["kf_t"][ri])))) - 1)]
+        sel = np.flatnonzero((P["rdv_a"] == ri) & (P["rdv_time"] <= t_train))
+        for bi in np.unique(P["rdv_b"][sel]):
+            w = sel[P["rdv_b"][sel] == bi]
+            Ga = groundtruth_at(r.groundtruth, P["rdv_time"][w])
+            Gb = groundtruth_at(ds.robots[bi].groundtruth, P["rdv_time"][w])
+            p = _np_between(Ga, Gb)
+            dr.append(P["rdv_raw_range"][w] - np.hypot(p[:, 0], p[:, 1]))
+            db.append(_wrap(P["rdv_raw_bearing"][w] - np.arctan2(p[:, 1], p[:, 0])))
+    rdv = (_robust_rms(np.concatenate(dr)) if dr else np.nan, _robust_rms(np.concatenate(db)) if db else np.nan)
     pooled = {k: _robust_rms(np.concatenate(v)) if v else np.nan for k, v in pooled.items()}
     if not all(np.isfinite(list(pooled.values()))):
         return None, {"source": "none: no ground truth in the training portion"}
@@ -349,11 +367,14 @@ def estimate_noise(ds: MrclamDataset, P: Prepared, train_fraction: float):
     for r in ds.robots:
         f = {k: (per[r.subject].get(k) if np.isfinite(per[r.subject].get(k, np.nan)) else pooled[k])
              for k in pooled}
-        f["vlat"] = max(f["vlat"], 1e-3)
+        for k, floor in _SIGMA_FLOOR.items():  # noise-free logs must not give sigma = 0
+            f[k] = max(f[k], floor)
         noise.append(NoiseParams(*(jnp.asarray(float(f[k])) for k in ("v", "vlat", "omega", "r", "beta"))))
         rep[str(r.subject)] = {"sigma_v": f["v"], "sigma_vlat": f["vlat"], "sigma_omega": f["omega"],
                                "sigma_r": f["r"], "sigma_beta": f["beta"],
                                "from": "own ground truth" if per[r.subject] else "pooled (no ground truth)"}
+    if np.all(np.isfinite(rdv)):
+        rep["rendezvous"] = {"sigma_r": max(rdv[0], _SIGMA_FLOOR["r"]), "sigma_beta": max(rdv[1], _SIGMA_FLOOR["beta"])}
     rep["source"] = (f"ground truth of the first {train_fraction:.0%} of each robot's keyframes "
                      "(RMS after 5-robust-sigma clipping)")
     return noise, rep
@@ -488,6 +509,82 @@ def ekf_slam(meas: TeamMeasurements, robot: int, noise: NoiseParams, gate: float
     return np.asarray(poses)[:T], lms
 
 
+_MC_EKF: dict = {}
+
+
+def _mc_ekf_pad(meas: TeamMeasurements):
+    """``(T, V)``: keyframes and slots per epoch shared by every robot (one compile)."""
+    V = [np.bincount(meas.lm_pose[meas.lm_robot == i], minlength=1).max(initial=1)
+         for i in range(meas.num_robots)]
+    return int(max(meas.num_poses)), int(max(V))
+
+
+def ekf_slam_montecarlo(meas: TeamMeasurements, robot: int, noise: NoiseParams, fej: bool = False,
+                        pad=None):
+    """One robot through :func:`jaxsam.montecarlo.ekf.ekf_slam` (EKF or FEJ-EKF, no gating).
+
+    Epochs are the robot's keyframes; increments and their body-frame covariance come from
+    the same equivalent controls and noise as the smoothers (eq. 4-7), observations are the
+    keyframe-compensated ones with eq. 11 covariances. That EKF initialises a landmark from
+    every slot flagged as a first sighting, so only the first row of a landmark in the epoch
+    of its first sighting is kept (the other rows of that epoch are dropped). ``pad = (T, V)``
+    pads epochs (zero motion) and slots so that robots share one compile.
+    Returns ``(keyframe poses (T, 3), landmarks (M, 2) NaN where unseen)``.
+    """
+    from ..horizontal.motion import motion_covariance_body
+    from ..montecarlo import ekf as mc_ekf
+    from ..montecarlo.scenarios import SlamLayout, SlamTrial
+
+    T, M = int(meas.num_poses[robot]), meas.num_points
+    rows = np.flatnonzero((meas.lm_robot == robot) & (meas.lm_pose >= 1))
+    rows = rows[np.argsort(meas.lm_pose[rows], kind="stable")]
+    ep, lm = meas.lm_pose[rows], meas.lm_point[rows]
+    first_ep = np.full(M, T)
+    np.minimum.at(first_ep, lm, ep)
+    _, first_row = np.unique(lm, return_index=True)
+    is_first = np.zeros(rows.size, bool)
+    is_first[first_row] = True
+    keep = is_first | (ep != first_ep[lm])
+    rows, ep, lm, is_first = rows[keep], ep[keep], lm[keep], is_first[keep]
+    counts = np.bincount(ep, minlength=T)
+    V = max(1, int(counts.max()))
+    Tp, Vp = (T, V) if pad is None else pad
+    if Tp < T or Vp < V:
+        raise ValueError("ekf_slam_montecarlo: pad smaller than the robot's data")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(rows.size) - start[ep]
+    slot_obs = np.zeros((Tp, Vp), np.int32)
+    slot_mask = np.zeros((Tp, Vp), bool)
+    slot_first = np.zeros((Tp, Vp), bool)
+    slot_obs[ep, slot] = np.arange(rows.size)
+    slot_mask[ep, slot] = True
+    slot_first[ep, slot] = is_first
+    layout = SlamLayout(jnp.zeros(3), jnp.zeros((M, 2)), ep.astype(np.int32), lm.astype(np.int32),
+                        slot_obs, slot_mask, slot_first, first_ep, 1.0)
+    u = jnp.asarray(np.concatenate([meas.controls[robot], np.zeros((Tp - T, 3))]))
+    dt = jnp.asarray(np.concatenate([meas.dt[robot], np.ones(Tp - T)]))
+    inc = body_increment(u, dt)
+    cov = jax.vmap(motion_covariance_body, in_axes=(0, 0, None))(u, dt, noise.motion)
+    r, b = jnp.asarray(meas.lm_range[rows]), jnp.asarray(meas.lm_bearing[rows])
+    trial = SlamTrial(jnp.zeros((Tp, 3)), inc, cov, cartesian_observation(r, b),
+                      observation_covariance(r, b, noise.sigma_r, noise.sigma_beta))
+    if fej not in _MC_EKF:
+        _MC_EKF[fej] = jax.jit(lambda lay, tr: mc_ekf.ekf_slam(lay, tr, fej))
+    final, out = _MC_EKF[fej](layout, trial)
+    poses = np.concatenate([np.zeros((1, 3)), np.asarray(out["pose"])])[:T]
+    lms = np.asarray(final.mean[3:]).reshape(M, 2).copy()
+    lms[first_ep >= T] = np.nan
+    return poses, lms
+
+
+def ekf_pad(meas: TeamMeasurements):
+    """``(T, S, K)`` padding that lets every robot of ``meas`` share one EKF compile."""
+    N = meas.num_robots
+    per_kf = [np.bincount(meas.lm_pose[meas.lm_robot == i], minlength=1).max(initial=1) for i in range(N)]
+    n_obs = [int((meas.lm_robot == i).sum()) for i in range(N)]
+    return int(max(meas.num_poses)), int(max(per_kf)), max(max(n_obs), 1)
+
+
 # --------------------------------------------------------------------------- metrics
 
 def ate(est_xy, gt_xy):
@@ -512,15 +609,19 @@ def _landmark_rmse(lms, truth, Tf):
 
 # --------------------------------------------------------------------------- solving
 
-def _solver(linear: str):
-    if linear == "structured":
-        from ..horizontal import structured  # noqa: WPS433 (optional, another module)
-        cls = [getattr(structured, n) for n in dir(structured)
-               if n[0].isupper() and hasattr(getattr(structured, n), "build")
-               and hasattr(getattr(structured, n), "solve")]
-        if not cls:
-            raise ValueError("mrclam: jaxsam.horizontal.structured has no linear solver class")
-        return LevenbergMarquardt(max_iters=60, linear_solver=cls[0]())
+def _solver(linear: str, problem=None):
+    """Levenberg-Marquardt with the chosen linear solver (``chain`` needs the problem)."""
+    if linear == "auto":
+        try:
+            from ..horizontal.structured import ChainSchur  # noqa: F401
+            linear = "chain"
+        except ImportError:  # pragma: no cover
+            linear = "dense"
+    if linear == "chain" and problem is not None:
+        from ..horizontal.structured import ChainSchur
+        return LevenbergMarquardt(max_iters=60, linear_solver=ChainSchur(problem))
+    if linear not in ("dense", "chain"):
+        raise ValueError(f"mrclam: unknown linear solver {linear!r} (dense, chain, auto)")
     return LevenbergMarquardt(max_iters=60, linear_solver=DenseCholesky())
 
 
@@ -538,24 +639,47 @@ def _points(tp, sol, M):
     return pts
 
 
+_COMPILED: dict = {}
+
+
+def solve_timed(problem, values, solver):
+    """:func:`jaxsam.horizontal.solver.solve` with XLA compilation timed apart.
+
+    Compiled solves are cached by problem structure (shapes and static fields), so robots
+    and passes of one structure compile once. Returns ``(solution, run_s, compile_s)``.
+    """
+    values = check_values(problem, values)
+    leaves, tree = jax.tree.flatten((problem, values, solver))
+    key = (tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
+    compile_s = 0.0
+    if key not in _COMPILED:
+        t = time.perf_counter()
+        _COMPILED[key] = _solve_jit.lower(problem, values, solver).compile()
+        compile_s = time.perf_counter() - t
+    t = time.perf_counter()
+    sol = _COMPILED[key](problem, values, solver)
+    jax.block_until_ready(sol.values)
+    return sol, time.perf_counter() - t, compile_s
+
+
 def _solve_gated(meas, noise, robots, solver, *, poses_local=None, anchors0=None, lm_weight=None,
-                 rdv_weight=None, gate=CHI2_2_999, passes=2, rebuild=None, pad=None):
+                 rdv_weight=None, gate=CHI2_2_999, passes=2, rebuild=None, pad=None, rdv_sigmas=None):
     """Solve, mask chi2 outliers, solve again; returns (tp, solution, lm_w, rdv_w, seconds, meas).
 
     ``pad``: optional static structure (see :func:`pad_problem`) so that problems of several
     robots share one compiled solve.
     """
-    t_total = 0.0
+    t_total = c_total = 0.0
     tp = _padded(team_problem(meas, noise, robots, lm_weight=lm_weight, rdv_weight=rdv_weight,
-                              poses_local=poses_local, anchors0=anchors0), pad)
+                              poses_local=poses_local, anchors0=anchors0, rdv_sigmas=rdv_sigmas), pad)
     lmw = np.ones(len(meas.lm_robot)) if lm_weight is None else np.asarray(lm_weight, float).copy()
     rdw = np.ones(len(meas.rdv_robot_a)) if rdv_weight is None else np.asarray(rdv_weight, float).copy()
     sol = None
     for p in range(passes):
-        t = time.perf_counter()
-        sol = solve(tp.problem, tp.init, solver)
-        jax.block_until_ready(sol.values)
-        t_total += time.perf_counter() - t
+        slv = _solver(solver, tp.problem) if isinstance(solver, str) else solver
+        sol, run_s, comp_s = solve_timed(tp.problem, tp.init, slv)
+        t_total += run_s
+        c_total += comp_s
         if p == passes - 1:
             break
         if rebuild is not None:
@@ -569,9 +693,21 @@ def _solve_gated(meas, noise, robots, solver, *, poses_local=None, anchors0=None
         full_local = [None] * meas.num_robots
         for r, pl in zip(tp.robots, poses_l):
             full_local[r] = pl
-        tp = _padded(team_problem(meas, noise, robots, lm_weight=lmw, rdv_weight=rdw,
-                                  poses_local=full_local, anchors0=anchors, points0=pts), pad)
-    return tp, sol, lmw, rdw, t_total, meas
+        try:
+            tp_new = team_problem(meas, noise, robots, lm_weight=lmw, rdv_weight=rdw,
+                                  poses_local=full_local, anchors0=anchors, points0=pts,
+                                  rdv_sigmas=rdv_sigmas)
+        except ValueError as e:  # gating cut a robot off: keep its rows rather than lose it
+            if "cannot be aligned" not in str(e):
+                raise
+            _log("      gating would disconnect a robot: outlier masking skipped for this pass")
+            lmw = np.ones_like(lmw) if lm_weight is None else np.asarray(lm_weight, float).copy()
+            rdw = np.ones_like(rdw) if rdv_weight is None else np.asarray(rdv_weight, float).copy()
+            tp_new = team_problem(meas, noise, robots, lm_weight=lmw, rdv_weight=rdw,
+                                  poses_local=full_local, anchors0=anchors, points0=pts,
+                                  rdv_sigmas=rdv_sigmas)
+        tp = _padded(tp_new, pad)
+    return tp, sol, lmw, rdw, t_total, meas, c_total
 
 
 def _local_poses(tp, sol):
@@ -701,8 +837,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robot subjects to use (default: all with odometry)")
     parser.add_argument("--train-fraction", type=float, default=0.2,
                         help="fraction of each robot's keyframes whose ground truth sets the noise")
-    parser.add_argument("--linear-solver", choices=("dense", "structured"), default="dense",
-                        help="linear solver of the Levenberg-Marquardt step")
+    parser.add_argument("--linear-solver", choices=("auto", "dense", "chain"), default="auto",
+                        help="linear solver of the Levenberg-Marquardt step: dense Cholesky, or "
+                        "chain (block-tridiagonal pose chains + dense Schur border, "
+                        "jaxsam.horizontal.structured.ChainSchur); auto: chain when available")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 
@@ -727,12 +865,12 @@ def run(args) -> int:
 
     _log(f"[2/6] noise from ground truth (first {args.train_fraction:.0%} of each robot)")
     noise, noise_rep = estimate_noise(ds, P, args.train_fraction)
-    solver = _solver(args.linear_solver)
+    solver = args.linear_solver
     if noise is None:
         _log("      no ground truth: noise from the residuals of a first solve")
         base = [NoiseParams(*(jnp.asarray(x) for x in (0.05, 0.01, 0.1, 0.1, 0.05)))] * N
         tp0 = team_problem(meas, base)
-        s0 = solve(tp0.problem, tp0.init, solver)
+        s0, _, _ = solve_timed(tp0.problem, tp0.init, _solver(solver, tp0.problem))
         g_m = [g for g in tp0.problem.groups if g.kind == "between"]
         g_o = [g for g in tp0.problem.groups if g.kind != "between"]
         def _scale(gs):  # noqa: E306
@@ -749,8 +887,9 @@ def run(args) -> int:
                  f"omega {f['sigma_omega']:.4f} rad/s, r {f['sigma_r']:.4f} m, beta {f['sigma_beta']:.4f} rad")
 
     results = {k: {"poses": [None] * N, "lms": [None] * N, "ate": [None] * N, "align": [None] * N,
-                   "lm_rmse": [None] * N} for k in ("dead_reckoning", "single_sam", "ekf", "csam")}
+                   "lm_rmse": [None] * N} for k in ("dead_reckoning", "single_sam", "ekf", "ekf_gated", "csam")}
     solve_s = {"single_sam": {}, "ekf": {}}
+    compile_s = {"single_sam": 0.0, "ekf": 0.0, "csam": 0.0}
     truth = ds.landmark_truth
 
     def score(name, i, poses, lms):
@@ -771,8 +910,9 @@ def run(args) -> int:
     n_obs = [int((meas.lm_robot == i).sum()) for i in range(N)]
     pad = (max(T), meas.num_points, (max(T) - 1, max(n_obs)))  # one compile for every robot
     for i, s in enumerate(P["robots"]):
-        tp, sol, _, _, sec, _ = _solve_gated(meas, noise, [i], solver, pad=pad)
+        tp, sol, _, _, sec, _, comp = _solve_gated(meas, noise, [i], solver, pad=pad)
         solve_s["single_sam"][str(s)] = sec
+        compile_s["single_sam"] += comp
         poses = np.asarray(sol.values.poses)[:T[i]]
         lms = _points(tp, sol, meas.num_points)
         single_local[i], single_maps[i] = poses, lms
@@ -781,26 +921,44 @@ def run(args) -> int:
              f"{sec:.2f} s, ATE {results['single_sam']['ate'][i]}")
 
     _log("[4/6] EKF SLAM per robot")
-    per_kf = [np.bincount(meas.lm_pose[meas.lm_robot == i], minlength=1).max(initial=1) for i in range(N)]
-    ekf_pad = (max(T), int(max(per_kf)), max(max(n_obs), 1))
+    pad_e = ekf_pad(meas)
+    pad_m = _mc_ekf_pad(meas)
     for i, s in enumerate(P["robots"]):
         t = time.perf_counter()
-        poses, lms = ekf_slam(meas, i, noise[i], pad=ekf_pad)
-        solve_s["ekf"][str(s)] = time.perf_counter() - t
+        poses, lms = ekf_slam_montecarlo(meas, i, noise[i], pad=pad_m)
+        sec = time.perf_counter() - t
+        if i == 0:  # first call compiles: run again for the time
+            compile_s["ekf"] = sec
+            t = time.perf_counter()
+            ekf_slam_montecarlo(meas, i, noise[i], pad=pad_m)
+            sec = time.perf_counter() - t
+            compile_s["ekf"] -= sec
+        solve_s["ekf"][str(s)] = sec
+        pg, lg = ekf_slam(meas, i, noise[i], pad=pad_e)
+        score("ekf_gated", i, pg, lg)
         score("ekf", i, poses, lms)
-        _log(f"      robot {s}: ATE {results['ekf']['ate'][i]}")
+        _log(f"      robot {s}: ATE {results['ekf']['ate'][i]} (chi2-gated EKF {results['ekf_gated']['ate'][i]})")
 
     _log(f"[5/6] joint C-SAM of {N} robots (n = {3 * (sum(T) + N) + 2 * meas.num_points} variables)")
     anchors0 = anchors_from_landmarks(meas, single_local, maps_local=single_maps)
+    rdv_sigmas = None
+    if "rendezvous" in noise_rep:
+        rdv_sigmas = (noise_rep["rendezvous"]["sigma_r"], noise_rep["rendezvous"]["sigma_beta"])
+        _log(f"      rendezvous noise from ground truth: sigma_r {rdv_sigmas[0]:.4f} m, "
+             f"sigma_beta {rdv_sigmas[1]:.4f} rad")
 
     def rebuild(tp, sol):
         heads = [w[:, 2] for w in _world_poses(tp, sol)]
         return team_measurements(P, heads)
 
     if N > 1:
-        tp, sol, lmw, rdw, sec, meas_c = _solve_gated(meas, noise, None, solver, poses_local=single_local,
-                                                       anchors0=anchors0, rebuild=rebuild)
+        heads0 = [single_local[i][:, 2] + anchors0[i, 2] for i in range(N)]  # own SAM + anchors
+        meas = team_measurements(P, heads0)
+        tp, sol, lmw, rdw, sec, meas_c, comp = _solve_gated(
+            meas, noise, None, solver, poses_local=single_local, anchors0=anchors0, rebuild=rebuild,
+            rdv_sigmas=rdv_sigmas)
         solve_s["csam"] = sec
+        compile_s["csam"] = comp
         world = _world_poses(tp, sol)
         csam_lms = _points(tp, sol, meas.num_points)
         _log(f"      {int(sol.iterations)} LM iterations, {sec:.1f} s, status {int(sol.status)}, "
@@ -826,16 +984,19 @@ def run(args) -> int:
 
     lm_rmse = {"csam": _landmark_rmse(csam_lms, truth, T_joint),
                "single_sam": {n: results["single_sam"]["lm_rmse"][i] for i, n in enumerate(names)},
-               "ekf": {n: results["ekf"]["lm_rmse"][i] for i, n in enumerate(names)}}
+               "ekf": {n: results["ekf"]["lm_rmse"][i] for i, n in enumerate(names)},
+               "ekf_gated": {n: results["ekf_gated"]["lm_rmse"][i] for i, n in enumerate(names)}}
     metrics = {
         "dataset": str(ds.path),
         "ate_dead_reckoning": per_robot("dead_reckoning"),
         "ate_single_sam": per_robot("single_sam"),
         "ate_ekf": per_robot("ekf"),
         "ate_csam": per_robot("csam"),
+        "ate_ekf_gated": per_robot("ekf_gated"),
         "ate_csam_joint_alignment": ate_joint,
         "landmark_rmse": lm_rmse,
         "solve_s": solve_s,
+        "compile_s": compile_s,
         "robots_without_ground_truth": [n for n, h in zip(names, has_gt) if not h],
         "noise": noise_rep,
         "setup": {

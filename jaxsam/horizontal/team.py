@@ -246,7 +246,7 @@ def _noise_per_robot(noise, N):
 
 def team_problem(meas: TeamMeasurements, noise, robots: Sequence[int] | None = None, *,
                  lm_weight=None, rdv_weight=None, poses_local=None, anchors0=None,
-                 points0=None) -> TeamProblem:
+                 points0=None, rdv_sigmas=None) -> TeamProblem:
     """The C-SAM problem of ``robots`` (default all; one robot gives its own SAM).
 
     Args:
@@ -261,6 +261,8 @@ def team_problem(meas: TeamMeasurements, noise, robots: Sequence[int] | None = N
             :func:`anchors_from_landmarks`; the reference's is forced to the identity).
         points0: optional ``(M, 2)`` initial landmarks in the common frame (team ids; NaN
             rows fall back to the first sighting).
+        rdv_sigmas: optional ``(sigma_r, sigma_beta)`` of the rendezvous measurements
+            (default: the observer's landmark figures).
 
     Raises:
         ValueError: bad measurements (see :meth:`TeamMeasurements.validate`), unknown or
@@ -336,7 +338,10 @@ def team_problem(meas: TeamMeasurements, noise, robots: Sequence[int] | None = N
             po[a_] + np.asarray(meas.rdv_pose_a, int)[rdv_rows], an[a_],
             po[b_] + np.asarray(meas.rdv_pose_b, int)[rdv_rows], an[b_],
             np.asarray(meas.rdv_range, float)[rdv_rows], np.asarray(meas.rdv_bearing, float)[rdv_rows],
-            sr[a_], sb[a_], weight=rdw[rdv_rows]))
+            *((sr[a_], sb[a_]) if rdv_sigmas is None else
+              (jnp.broadcast_to(jnp.asarray(rdv_sigmas[0], dtype=jnp.float64), a_.shape),
+               jnp.broadcast_to(jnp.asarray(rdv_sigmas[1], dtype=jnp.float64), a_.shape))),
+            weight=rdw[rdv_rows]))
         lm_rows = (rows_ref, rows_oth)
         _check_connected(robots, lm_robot, lm_point, use_lm & (lmw > 0), ra[rdv_rows][rdw[rdv_rows] > 0],
                          rb[rdv_rows][rdw[rdv_rows] > 0])
@@ -369,7 +374,8 @@ def team_problem(meas: TeamMeasurements, noise, robots: Sequence[int] | None = N
             if np.isnan(pts[p, 0]):
                 z = cartesian_observation(rng[k], brg[k])
                 pts[p] = np.asarray(transform_point(world[lm_robot[k]][lm_pose[k]], z))
-    poses0 = jnp.concatenate([world[r] for r in robots] +
+    # pose variables are in each robot's own frame (the factors apply the anchors)
+    poses0 = jnp.concatenate([jnp.asarray(poses_local[r], dtype=jnp.float64) for r in robots] +
                              ([jnp.asarray(anchors0)] if multi else []), 0)
     poses0 = poses0.at[:, 2].set(wrap_angle(poses0[:, 2]))
     init = Values(poses0, jnp.asarray(pts[ids]).reshape(-1, 2))

@@ -14,6 +14,8 @@ increments, translation (m) and rotation (rad).
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,7 +87,8 @@ def rpe(truth, est):
 
 def anees(nees):
     """ANEES per step: mean over runs (axis 0), ignoring NaN; numpy."""
-    with np.errstate(invalid="ignore"):
+    with warnings.catch_warnings():   # all-NaN columns (nothing mapped yet) give NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
         return np.nanmean(np.asarray(nees), axis=0)
 
 
@@ -116,7 +119,8 @@ def consistency_summary(nees_pose, nees_landmarks=None, level: float = 0.95) -> 
         nl = np.asarray(nees_landmarks)
         l_lo, l_hi = anees_bounds(N, 2, level)
         per = anees(nl)                                     # (T, M)
-        with np.errstate(invalid="ignore"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
             al = np.nanmean(per, axis=-1)                   # (T,)
         out.update(anees_landmarks=al, bounds_landmarks=(l_lo, l_hi),
                    anees_landmarks_final=float(al[-1]),

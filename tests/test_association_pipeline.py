@@ -21,7 +21,7 @@ BASE = Scenario(num_steps=40, num_landmarks=10, max_rendezvous=10, slip_vehicle=
 def tiny():
     cfg = AssociationScenario(base=BASE, outlier_rate=0.25)
     lay = make_association_layout(cfg)
-    return cfg, lay, simulate_association(jax.random.PRNGKey(3), cfg, lay)
+    return cfg, lay, jax.jit(lambda k: simulate_association(k, cfg, lay))(jax.random.PRNGKey(3))
 
 
 def test_simulation_shares_and_labels(tiny):
@@ -48,7 +48,7 @@ def test_simulation_shares_and_labels(tiny):
 def test_missed_detection_rate_binomial():
     cfg = AssociationScenario(base=BASE, outlier_rate=0.0, p_miss=0.2)
     lay = make_association_layout(cfg)
-    ds = jax.vmap(lambda k: simulate_association(k, cfg, lay))(jax.random.split(jax.random.PRNGKey(0), 20))
+    ds = jax.jit(jax.vmap(lambda k: simulate_association(k, cfg, lay)))(jax.random.split(jax.random.PRNGKey(0), 20))
     K = lay.base.obs_pose[0].size
     miss = 1.0 - np.asarray(ds.det_valid[0][:, :K]).mean()
     n = 20 * K
@@ -104,7 +104,9 @@ def test_all_rejected_stays_separate_and_says_so(tiny):
     from jaxsam.association.pipeline import associate_two_vehicles, build_submap
     cfg, lay, d = tiny
     subs = tuple(build_submap(cfg, d, v, window=10) for v in range(2))
-    bad = d._replace(cand_valid=d.cand_valid & ~d.cand_true)
+    # only the one-sided confusions (landmarks mistaken for the other vehicle) remain
+    first_confusion = 2 * lay.base.rdv_time.size + 2 * lay.num_wrong_time
+    bad = d._replace(cand_valid=d.cand_valid & (jnp.arange(d.cand_valid.size) >= first_confusion))
     with pytest.warns(UserWarning, match="sub-maps stay separate"):
         res = associate_two_vehicles(cfg, bad, subs)
     assert not res.aligned and res.values is None and "rejected" in res.message

@@ -94,11 +94,15 @@ def run(args) -> int:
             if k == 0 and (keep is None or abs(r - 0.2) < abs(keep[0] - 0.2)):
                 keep = (r, res, d)
         if k == 0:
-            # no silent failure: only spurious candidates
-            d_bad = d0._replace(cand_valid=d0.cand_valid & ~d0.cand_true)
+            # no silent failure: only the one-sided spurious candidates of the largest rate
+            rmax = max(args.rates)
+            d_max = simulate_association(key, cfgs[rmax], layouts[rmax])
+            first = 2 * layouts[rmax].base.rdv_time.size + 2 * layouts[rmax].num_wrong_time
+            import jax.numpy as jnp
+            d_bad = d_max._replace(cand_valid=d_max.cand_valid & (jnp.arange(d_max.cand_valid.size) >= first))
             with warnings.catch_warnings(record=True) as w:
                 warnings.simplefilter("always")
-                res_bad = associate_two_vehicles(cfgs[r0], d_bad, subs, method=args.method)
+                res_bad = associate_two_vehicles(cfgs[rmax], d_bad, subs, method=args.method)
             all_rejected = dict(aligned=bool(res_bad.aligned), message=res_bad.message,
                                 warned=any("sub-maps stay separate" in str(x.message) for x in w))
             log(f"all-spurious case: aligned={res_bad.aligned}: {res_bad.message}")

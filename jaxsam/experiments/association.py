@@ -13,8 +13,9 @@ Writes ``metrics.json``: ``sweep``, a list of entries (means over trials) with
 ``outlier_rate``, ``rendezvous_precision``, ``rendezvous_recall``,
 ``landmark_association_f1`` (pairwise over all detections of both vehicles),
 ``joint_map_rmse`` and ``joint_map_rmse_oracle`` (m), plus ``within_vehicle_f1``,
-``cross_map_f1``, ``aligned_fraction``; ``all_rejected_case`` (a trial whose candidates are
-all spurious: the sub-maps must stay separate and say so) and ``targets``. Figures:
+``cross_map_f1``, ``aligned_fraction``; ``all_rejected_case`` (trial 0 with only the
+one-sided spurious candidates of the largest rate: the sub-maps must stay separate and say
+so) and ``targets``. Figures:
 ``association_sweep.png`` (precision/recall/F1 and RMSE vs outlier rate) and
 ``association_map.png`` (the joint map of one trial at the middle rate).
 """

@@ -274,7 +274,7 @@ def worker_batch(a):
     from jaxsam.horizontal.solver import LevenbergMarquardt, solve, solve_batch
     from jaxsam.horizontal.structured import ChainSchur
     N, B = a.N, a.batch
-    out = dict(case=f"MC {B} x 2x{N}", N=N, batch=B)
+    out = dict(case=f"MC {B} x 2x{N}", N=N, batch=B)  # solve_batch default: lax.map, batch_size 1 on CPU
     sc = scenario(N, 0, a.rendezvous)
     from jaxsam.simulation.two_vehicles import make_layout
     layout = make_layout(sc)
@@ -294,6 +294,10 @@ def worker_batch(a):
         out[f"{tag}_iters_max"] = int(jnp.max(s.iterations))
         out[f"{tag}_converged"] = int(jnp.sum(s.status == 0))
         res[tag] = np.asarray(s.cost)
+        if tag == "jax" and a.vmap_all:   # the whole batch in one vmap, for comparison
+            jax.block_until_ready(solve_batch(sp, sv, lm, batch_size=None))
+            out["jax_vmap_all_s"] = _timeit(lambda: jax.block_until_ready(
+                solve_batch(sp, sv, lm, batch_size=None)), a.repeats)[0]
         if tag == "jax":
             ref = [float(solve(cases[k][3].problem, cases[k][3].init,
                                LevenbergMarquardt(rtol=a.rtol, atol=a.atol)).cost) for k in range(min(4, B))]
@@ -308,7 +312,12 @@ def worker_batch(a):
     out["gtsam_s"] = time.perf_counter() - t
     gc = np.array([r[0] for r in gres])
     out["gtsam_iters_max"] = int(max(r[1] for r in gres))
-    out["rel_cost_jaxg_vs_gtsam_max"] = float(np.max(np.abs(res["jaxg"] - gc) / gc))
+    rel = (res["jaxg"] - gc) / gc
+    out["rel_cost_jaxg_vs_gtsam_max"] = float(np.max(np.abs(rel)))
+    out["rel_cost_jaxg_vs_gtsam_median"] = float(np.median(np.abs(rel)))
+    out["trials_same_cost_1e-6"] = int(np.sum(np.abs(rel) <= 1e-6))
+    out["trials_jaxg_lower"] = int(np.sum(rel < -1e-6))
+    out["trials_gtsam_lower"] = int(np.sum(rel > 1e-6))
     return out
 
 
@@ -317,7 +326,7 @@ def worker_batch(a):
 def _run_worker(kind, N, a):
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", kind, "--N", str(N),
            "--batch", str(a.batch), "--repeats", str(a.repeats), "--rtol", str(a.rtol),
-           "--atol", str(a.atol), "--rendezvous", str(a.rendezvous), "--dense-max", str(a.dense_max)]
+           "--atol", str(a.atol), "--vmap-all", str(a.vmap_all), "--rendezvous", str(a.rendezvous), "--dense-max", str(a.dense_max)]
     print(f"# running {kind} N={N} ...", file=sys.stderr, flush=True)
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
@@ -331,6 +340,8 @@ def _table(rows, a):
     print("single solves (times in s; ratio = jaxsam / GTSAM, < 1 means jaxsam is faster):")
     h = ("case", "factors", "border", "jax", "jax-g", "gtsam", "ratio", "ratio-g", "it j/g", "compile",
          "new-prob", "dense", "dcost", "gcost", "rss MB")
+    print("(jax: C-SAM problem; jax-g: GTSAM's formulation in jaxsam; compile = first call - steady call;\n"
+          " dcost: rel. cost diff ChainSchur vs dense; gcost: jax-g cost / GTSAM cost - 1)")
     print(" | ".join(h))
     for r in rows:
         if "error" in r:
@@ -343,7 +354,7 @@ def _table(rows, a):
                           f"{r['jax_iters']}/{r['gtsam_iters']}", f"{r['jax_first_s'] - r['jax_s']:.1f}",
                           f"{r['jax_new_problem_s']:.3f}", f"{r['dense_s']:.4f}" if "dense_s" in r else "-",
                           f"{r['rel_cost_vs_dense']:.1e}" if "rel_cost_vs_dense" in r else "-",
-                          f"{r['rel_cost_jaxg_vs_gtsam']:.1e}", f"{r['jax_peak_rss_mb']:.0f}"]))
+                          f"{r['jaxg_cost'] / r['gtsam_cost'] - 1:+.1e}", f"{r['jax_peak_rss_mb']:.0f}"]))
     print("profile of one LM iteration (s): linearize | build (assembly) | linear solve | cost")
     for r in rows:
         if "prof_solve_s" in r:
@@ -360,6 +371,12 @@ def _table(rows, a):
                   f"{r['gtsam_with_graph_s'] / r['jax_s']:.2f}x); compile {r['jax_first_s'] - r['jax_s']:.1f} s; "
                   f"iters max {r['jax_iters_max']}/{r['gtsam_iters_max']}; converged {r['jax_converged']}/{B}; "
                   f"max rel cost vs GTSAM {r['rel_cost_jaxg_vs_gtsam_max']:.1e}, vs dense {r['rel_cost_vs_dense_max']:.1e}")
+            print(f"  GTSAM formulation, jaxsam vs GTSAM: {r['trials_same_cost_1e-6']}/{B} trials at the same cost "
+                  f"(1e-6; median rel diff {r['rel_cost_jaxg_vs_gtsam_median']:.1e}); lower cost: jaxsam in "
+                  f"{r['trials_jaxg_lower']}, GTSAM in {r['trials_gtsam_lower']} (other local minima)")
+            if "jax_vmap_all_s" in r:
+                print(f"  one vmap over all {B} (batch_size=None): {r['jax_vmap_all_s']:.3f} s "
+                      f"({B / r['jax_vmap_all_s']:.0f}/s)")
 
 
 def main(argv=None):
@@ -373,6 +390,7 @@ def main(argv=None):
     ap.add_argument("--rendezvous", type=int, default=5)
     ap.add_argument("--dense-max", type=int, default=2000, help="largest n solved densely too")
     ap.add_argument("--json", default=None)
+    ap.add_argument("--vmap-all", type=int, default=1, help="also time one vmap over the whole batch")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--N", type=int, default=100, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)

@@ -10,9 +10,13 @@ into the grid.
 Gating (paper: "if the innovation is too large, increase the uncertainty and redo the
 prediction"): when a laser or grid group fails its chi-square gate, the predicted ground
 covariance of that laser's element is inflated by ``FilterConfig.irregularity_*`` and the
-update is redone; the step is flagged as a surface irregularity for that laser. Groups
-that still fail the gate after the redo are skipped (flagged). Inputs that are NaN, not
-positive, or whose beam cannot meet the ground, are skipped and flagged as invalid.
+update is redone; the step is flagged as a surface irregularity for that laser. An IMU,
+gyro or rear-wheel gate inflates the robot angles and rates instead (a bump), so good
+sensors are not locked out. Groups that still fail the gate after the redo are skipped
+(flagged). Inputs that are NaN, not positive, or whose beam cannot meet the ground, are
+skipped and flagged as invalid. A laser whose element is lost (rejected several steps in a
+row, or its predicted beam misses the element's ground line) is re-initialised from its
+range (``FilterConfig.reacquire_after``), flagged as irregular.
 
 The innovation negative log-likelihood ``sum_k 0.5 (nu' S^-1 nu + log det 2 pi S)`` over
 the used rows is returned with the estimates; it is a smooth function of the noise

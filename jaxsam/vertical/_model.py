@@ -21,8 +21,9 @@ The wheel-line pitch is ``alpha = theta_r - theta_s`` (eq. 23).
 Choices made where the paper (and MODEL.md) is vague, in one place:
 
 1. **Heights are relative to the front-wheel contact** ``z_f``. The absolute vehicle height
-   is unobservable (no sensor measures it); it is dead-reckoned outside the state
-   (``z_f += dx * slope of the grid under the front wheel``). Grid heights are stored
+   is unobservable (no sensor measures it); it is dead-reckoned outside the state from
+   the grid heights under the front wheel (the wheel stands on the ground the lasers
+   mapped; per step, the secant of the grid heights it rolls over). Grid heights are stored
    absolute and, when read back, are assumed to share the current ``z_f`` error (common
    mode), so they only inform relative states; the ``z_f`` error accumulated since the
    write is added to their variance. This keeps the filter consistent with an unobservable,
@@ -34,8 +35,11 @@ Choices made where the paper (and MODEL.md) is vague, in one place:
    pitch error (centimetres for a shallow beam). Slope enters only the prediction: the
    element point moves to where the predicted beam meets the element's ground line.
 3. **IMU bias state.** The IMU's static error (~0.5 deg) is modelled as a slowly walking
-   bias; its dynamic error (~2 deg, taken as 2 sigma) as white noise. The bias is
-   observable because the run starts on a known level patch (see ``Prior``).
+   bias; its dynamic error (~2 deg, taken as 2 sigma) as white noise while moving (a much
+   smaller ``imu_rest`` at rest). The bias is observable only at rest on the known level
+   start patch (see ``Prior``); while moving it is indistinguishable from a ground slope,
+   so by default the filter keeps it as a Schmidt "consider" state there
+   (``FilterConfig.schmidt_bias``).
 4. **Suspension** (eq. 17): a torsion spring and damper at mid-wheelbase between the body
    and a massless wheel frame that follows the ground: ``I th_r'' = -k th_s - c th_s'``
    with ``th_s = th_r - alpha``; the wheel-line rate ``alpha'`` is predicted from the grid

@@ -155,18 +155,42 @@ def solve(problem: Problem, values: Values, solver=None) -> Solution:
 
 
 @eqx.filter_jit
-def _solve_batch(problem, values, solver):
+def _solve_batch(problem, values, solver, batch_size=None):
     axes = problem_batch_axes(problem)
-    return jax.vmap(lambda p, v: _solve(p, v, solver), in_axes=(axes, 0))(problem, values)
+    if batch_size is None:
+        return jax.vmap(lambda p, v: _solve(p, v, solver), in_axes=(axes, 0))(problem, values)
+    # lax.map over the batch: split the stacked data from the shared structure
+    isl = lambda x: x is None  # noqa: E731
+    data = jax.tree.map(lambda a, x: x if a == 0 else None, axes, problem, is_leaf=isl)
+    shared = jax.tree.map(lambda a, x: None if a == 0 else x, axes, problem, is_leaf=isl)
+
+    def one(args):
+        d, v = args
+        p = jax.tree.map(lambda a, x, y: x if a == 0 else y, axes, d, shared, is_leaf=isl)
+        return _solve(p, v, solver)
+
+    return jax.lax.map(one, (data, values), batch_size=None if batch_size == 1 else batch_size)
 
 
-def solve_batch(problems: Problem, values: Values, solver=None) -> Solution:
-    """Solve a stack of same-structure problems (:func:`stack_problems`) in one vmapped call.
+def solve_batch(problems: Problem, values: Values, solver=None, *, batch_size="auto") -> Solution:
+    """Solve a stack of same-structure problems (:func:`stack_problems`) in one compiled call.
 
     ``values`` has a leading batch axis on ``poses`` and ``points``.
+
+    Args:
+        batch_size: problems advanced together by ``vmap`` inside a ``lax.map`` over the
+            batch. ``None``: one ``vmap`` over the whole batch (every problem then runs to the
+            slowest one's iteration count, with a large working set: right for accelerators);
+            ``1``: one after another in one compiled loop. ``"auto"`` (default): 1 on CPU,
+            where it is measured fastest (benchmarks/README.md), else ``None``.
     """
     solver = LevenbergMarquardt() if solver is None else solver
-    return _solve_batch(problems, Values(jnp.asarray(values.poses), jnp.asarray(values.points)), solver)
+    if batch_size == "auto":
+        batch_size = 1 if jax.default_backend() == "cpu" else None
+    if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+        raise ValueError(f"solve_batch: batch_size must be None, 'auto' or an int >= 1, got {batch_size!r}")
+    return _solve_batch(problems, Values(jnp.asarray(values.poses), jnp.asarray(values.points)), solver,
+                        batch_size)
 
 
 def marginal_covariances(problem: Problem, values: Values, poses=(), points=(), linear_solver=None):

@@ -107,7 +107,7 @@ def test_vmap_batch_matches_dense_per_problem(csam):
     _, _, cps, ls = csam
     stacked = stack_problems([c.problem for c in cps])
     init = Values(jnp.stack([c.init.poses for c in cps]), jnp.stack([c.init.points for c in cps]))
-    sb = solve_batch(stacked, init, LevenbergMarquardt(linear_solver=ls))
+    sb = solve_batch(stacked, init, LevenbergMarquardt(linear_solver=ls), batch_size=None)  # one vmap
     for k, c in enumerate(cps):
         ref = solve(c.problem, c.init)
         assert abs(float(sb.cost[k]) - float(ref.cost)) <= 1e-8 * float(ref.cost)

@@ -28,6 +28,8 @@ from ..geometry import compose, inverse, wrap_angle
 from ..horizontal.motion import predict
 from ..horizontal.observation import range_bearing
 
+MIN_RANGE = 0.3  # m: nothing closer is detected (the vehicle body; a paper roll is ~0.2 m wide)
+
 __all__ = ["Scenario", "Layout", "TwoVehicleData", "make_layout", "simulate", "default_scenario"]
 
 
@@ -122,7 +124,7 @@ def _steer(x0, waypoints, scenario: Scenario):
 
 def _visible(pose, point, max_range, fov):
     r, b = range_bearing(pose, point)
-    return (r <= max_range) & (jnp.abs(b) <= 0.5 * fov) & (r > 0.05)
+    return (r <= max_range) & (jnp.abs(b) <= 0.5 * fov) & (r > MIN_RANGE)
 
 
 def make_layout(scenario: Scenario) -> Layout:
@@ -196,6 +198,12 @@ class TwoVehicleData(NamedTuple):
     start_Q: jax.Array
 
 
+def _fold_negative(r, b):
+    """A (very unlikely) negative noisy range ``-r`` at ``b`` is the same point as ``r`` at ``b + pi``."""
+    neg = r < 0
+    return jnp.abs(r), wrap_angle(jnp.where(neg, b + jnp.pi, b))
+
+
 def simulate(key, scenario: Scenario, layout: Layout | None = None) -> TwoVehicleData:
     """Simulate one trial (jit- and vmap-able over ``key`` once ``layout`` is made)."""
     layout = make_layout(scenario) if layout is None else layout
@@ -231,12 +239,14 @@ def _simulate(key, scenario: Scenario, layout: Layout) -> TwoVehicleData:
     for v in range(2):
         r, b = range_bearing(truth[v][layout.obs_pose[v]], layout.landmarks[layout.obs_landmark[v]])
         kr, kb = jax.random.split(keys[v])
-        rngs.append(r + scenario.sigma_r * jax.random.normal(kr, r.shape))
-        bears.append(wrap_angle(b + scenario.sigma_beta * jax.random.normal(kb, b.shape)))
+        r, b = _fold_negative(r + scenario.sigma_r * jax.random.normal(kr, r.shape),
+                              b + scenario.sigma_beta * jax.random.normal(kb, b.shape))
+        rngs.append(r)
+        bears.append(b)
     t = layout.rdv_time
     rp, bp = range_bearing(truth[0][t], truth[1][t][:, :2])
     rq, bq = range_bearing(truth[1][t], truth[0][t][:, :2])
     kr, kb = jax.random.split(k_rdv)
-    rr = jnp.stack([rp, rq]) + scenario.sigma_r * jax.random.normal(kr, (2, t.shape[0]))
-    bb = wrap_angle(jnp.stack([bp, bq]) + scenario.sigma_beta * jax.random.normal(kb, (2, t.shape[0])))
+    rr, bb = _fold_negative(jnp.stack([rp, rq]) + scenario.sigma_r * jax.random.normal(kr, (2, t.shape[0])),
+                            jnp.stack([bp, bq]) + scenario.sigma_beta * jax.random.normal(kb, (2, t.shape[0])))
     return TwoVehicleData(layout.controls, tuple(rngs), tuple(bears), rr, bb, truth, local, x0[1])

@@ -51,6 +51,7 @@ def supervised(setup):
     return jax.jit(loss), jax.jit(jax.grad(loss))
 
 
+@pytest.mark.slow
 def test_supervised_gradient_matches_fd_and_unrolled(setup, supervised):
     layout, data, run0, p = setup
     f, g = supervised
@@ -69,6 +70,7 @@ def test_supervised_gradient_matches_fd_and_unrolled(setup, supervised):
     np.testing.assert_allclose(_flat(g(pt, run0)), GU, rtol=1e-6, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_laplace_gradient_matches_fd(setup):
     layout, data, run0, p = setup
     loss = csam_laplace_loss(SC, layout)
@@ -78,6 +80,7 @@ def test_laplace_gradient_matches_fd(setup):
     np.testing.assert_allclose(G, fd, rtol=1e-5, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_vmap_of_gradient_equals_loop(setup, supervised):
     layout, data, run0, p = setup
     _, g = supervised
@@ -88,6 +91,7 @@ def test_vmap_of_gradient_equals_loop(setup, supervised):
                                    rtol=1e-9, atol=1e-15)
 
 
+@pytest.mark.slow
 def test_no_nan_at_zero_turn_rate_and_at_the_optimum(setup):
     layout, data, run0, p = setup
     straight = run0._replace(controls=run0.controls.at[..., 2].set(0.0))  # omega = 0 exactly
@@ -130,6 +134,7 @@ def test_laplace_nll_is_exact_for_a_linear_gaussian_problem():
     assert nll == pytest.approx(-np.log(val), rel=1e-7)
 
 
+@pytest.mark.slow
 def test_linear_logdet_of_dense_system_matches_numpy(setup):
     layout, data, run0, p = setup
     from jaxsam.horizontal.linear import DenseCholesky, linearize
@@ -143,6 +148,7 @@ def test_linear_logdet_of_dense_system_matches_numpy(setup):
         linear_logdet(cp.problem, (system.H,), object())
 
 
+@pytest.mark.slow
 def test_tune_takes_descent_steps_and_validates(setup):
     # a one-parameter quadratic through tune's BFGS: converges to the minimum
     data = {"a": jnp.array([1.0, 2.0, 3.0])}
@@ -161,6 +167,7 @@ def test_tune_takes_descent_steps_and_validates(setup):
         implicit_solve(cp.problem, cp.init, solver="lm")
 
 
+@pytest.mark.slow
 def test_ekf_innovation_nll_gradient_matches_fd():
     from jaxsam import vertical as V
     from jaxsam.simulation import terrain as tr
@@ -184,6 +191,7 @@ def test_ekf_innovation_nll_gradient_matches_fd():
     np.testing.assert_allclose(G, fd, rtol=2e-3, atol=1e-9)
 
 
+@pytest.mark.slow
 def test_cli_tune_tiny(tmp_path):
     from jaxsam.cli import main
     out = tmp_path / "tune"

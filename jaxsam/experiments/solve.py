@@ -23,14 +23,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
 
 import numpy as np
+
+from ._common import write_json
 
 __all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "structure_difference",
            "make_solver"]
@@ -213,21 +213,6 @@ def solve_graphs(graphs, solver):
     return _timed_compiled(solve_batch, stacked, values, solver)
 
 
-def _write_json(path, obj) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
-                               prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=2)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _read(path, missing):
     from ..io import read_g2o
 
@@ -295,7 +280,7 @@ def run(args) -> int:
         return 2
     print(json.dumps(report, indent=2))
     if args.json:
-        _write_json(args.json, report)
+        write_json(args.json, report)
     return 0
 
 

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .. import geometry as _geometry
 from ._classify import OBSTACLE, ROUGH, TRAVERSABLE, UNKNOWN, TraversabilityConfig
 
 __all__ = ["GridSpec", "SubGrids", "empty_subgrids", "assign_subgrids", "insert_points",
@@ -35,33 +36,17 @@ __all__ = ["GridSpec", "SubGrids", "empty_subgrids", "assign_subgrids", "insert_
 
 
 # --------------------------------------------------------------------------- SE(2)
-def _wrap(a):
-    return jnp.remainder(a + jnp.pi, 2.0 * jnp.pi) - jnp.pi
-
-
-def se2_compose(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    """``a (+) b``: pose ``b`` given in frame ``a``, expressed in ``a``'s parent frame."""
-    c, s = jnp.cos(a[..., 2]), jnp.sin(a[..., 2])
-    return jnp.stack([a[..., 0] + c * b[..., 0] - s * b[..., 1],
-                      a[..., 1] + s * b[..., 0] + c * b[..., 1],
-                      _wrap(a[..., 2] + b[..., 2])], -1)
-
-
-def se2_between(a: Float[Array, "... 3"], b: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
-    """``a^-1 (+) b``: pose ``b`` expressed in the frame of ``a``."""
-    c, s = jnp.cos(a[..., 2]), jnp.sin(a[..., 2])
-    dx, dy = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    return jnp.stack([c * dx + s * dy, -s * dx + c * dy, _wrap(b[..., 2] - a[..., 2])], -1)
+# Thin names over jaxsam.geometry (one SE(2) implementation in the package).
+se2_compose = _geometry.compose
+se2_between = _geometry.between
 
 
 def se2_apply(a: Float[Array, "3"], p: Float[Array, "... 2"], inverse: bool = False
               ) -> Float[Array, "... 2"]:
     """Points ``p`` of frame ``a`` into ``a``'s parent (or the reverse if ``inverse``)."""
-    c, s = jnp.cos(a[2]), jnp.sin(a[2])
     if inverse:
-        dx, dy = p[..., 0] - a[0], p[..., 1] - a[1]
-        return jnp.stack([c * dx + s * dy, -s * dx + c * dy], -1)
-    return jnp.stack([a[0] + c * p[..., 0] - s * p[..., 1], a[1] + s * p[..., 0] + c * p[..., 1]], -1)
+        return _geometry.inverse_transform_point(a, p)
+    return _geometry.transform_point(a, p)
 
 
 # --------------------------------------------------------------------------- containers

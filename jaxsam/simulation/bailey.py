@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import wrap_angle
-from ..horizontal.observation import range_bearing
+from .sensors import noisy_range_bearing
 
 __all__ = ["BaileyConfig", "BaileyLayout", "BaileyData", "vehicle_model", "make_layout", "simulate"]
 
@@ -195,8 +195,6 @@ def simulate(key, cfg: BaileyConfig, layout: BaileyLayout) -> BaileyData:
     """One trial's noisy controls and observations (jit- and vmap-able over ``key``)."""
     kc, kr, kb = jax.random.split(key, 3)
     noise = jax.random.normal(kc, layout.controls.shape) * jnp.array([cfg.sigma_v, cfg.sigma_g])[None, None, :]
-    r, b = range_bearing(layout.truth[layout.obs_pose], layout.landmarks[layout.obs_landmark])
-    n = r.shape[0]
-    r = r + cfg.sigma_r * jax.random.normal(kr, (n,))
-    b = wrap_angle(b + cfg.sigma_b * jax.random.normal(kb, (n,)))
+    r, b = noisy_range_bearing(kr, kb, layout.truth[layout.obs_pose],
+                               layout.landmarks[layout.obs_landmark], cfg.sigma_r, cfg.sigma_b)
     return BaileyData(layout.controls + noise, r, b)

@@ -123,14 +123,18 @@ def test_step_ahead_found_against_stored_heights():
     assert np.all(cls[away] != G.OBSTACLE)
 
 
-def assign_reference(poses, box, max_grids):
-    anchors, gs, a = [0], [], poses[0]
+def assign_reference(poses, box, max_grids, can=None):
+    can = np.ones(len(poses), bool) if can is None else can
+    anchors, gs, a, last = [0], [], poses[0], 0
     for t, p in enumerate(poses):
+        if can[t]:
+            last = t
         c, s = np.cos(a[2]), np.sin(a[2])
         lx, ly = c * (p[0] - a[0]) + s * (p[1] - a[1]), -s * (p[0] - a[0]) + c * (p[1] - a[1])
-        if not (box[0] <= lx <= box[1] and box[2] <= ly <= box[3]) and len(anchors) < max_grids:
-            anchors.append(t)
-            a = p
+        if (not (box[0] <= lx <= box[1] and box[2] <= ly <= box[3]) and len(anchors) < max_grids
+                and last > anchors[-1]):
+            anchors.append(last)
+            a = poses[last]
         gs.append(len(anchors) - 1)
     return gs, anchors
 
@@ -149,6 +153,16 @@ def test_assign_subgrids_matches_reference_and_flags_overflow():
                        keep_box=(-0.5, 1.5, -1.0, 1.0), max_grids=2)
     assert bool(G.assign_subgrids(poses, small)[2])
     assert not bool(over) or len(want_anchors) == SPEC.max_grids
+    # Anchors only at SAM poses (every 7th scan-rate pose): the latest one before leaving.
+    can = np.arange(120) % 7 == 0
+    gs, anchors, _ = G.assign_subgrids(poses, SPEC, jnp.asarray(can))
+    want_gs, want_anchors = assign_reference(poses, SPEC.keep_box, SPEC.max_grids, can)
+    np.testing.assert_array_equal(np.asarray(gs), want_gs)
+    a = np.asarray(anchors)
+    np.testing.assert_array_equal(a[a >= 0], want_anchors)
+    assert len(want_anchors) >= 3 and np.all(a[a >= 0] % 7 == 0)
+    with pytest.raises(ValueError, match="anchor_steps"):
+        G.assign_subgrids(poses, SPEC, jnp.ones(10, bool))
 
 
 @pytest.mark.parametrize("kind", ["translate", "rotate90", "one_grid"])

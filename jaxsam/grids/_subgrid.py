@@ -138,37 +138,60 @@ def _check_poses(poses, name="poses"):
     return poses
 
 
-def assign_subgrids(poses: Float[Array, "T 5"], spec: GridSpec
+def _check_anchor_steps(anchor_steps, T):
+    if anchor_steps is None:
+        return jnp.ones(T, bool)
+    a = jnp.asarray(anchor_steps)
+    if a.shape != (T,):
+        raise ValueError(f"anchor_steps must have shape ({T},) (one flag per pose), got {a.shape}")
+    return a.astype(bool)
+
+
+def assign_subgrids(poses: Float[Array, "T 5"], spec: GridSpec,
+                    anchor_steps: Bool[Array, "T"] | None = None
                     ) -> tuple[Int[Array, "T"], Int[Array, "G"], Bool[Array, ""]]:
     """Which sub-grid each time step writes into (a ``lax.scan`` over the poses).
 
     Grid 0 is anchored at pose 0; whenever pose ``t`` lies outside the current grid's
-    ``keep_box`` (in its anchor frame), grid ``g + 1`` is anchored at pose ``t``. Poses with
-    NaN in ``x, y, psi`` never start a grid (pose 0 must be finite).
+    ``keep_box`` (in its anchor frame), grid ``g + 1`` starts at step ``t``, anchored at the
+    latest pose ``s <= t`` allowed by ``anchor_steps`` (default: every pose, so ``s = t``).
+    With ``anchor_steps`` marking the SAM poses among scan-rate poses (e.g. every 20th),
+    every grid is anchored to a SAM pose, so it moves when C-SAM re-solves (keep the box's
+    back margin larger than the distance driven between SAM poses). No grid starts until a
+    new allowed pose follows the current anchor. Poses with NaN in ``x, y, psi`` never start
+    or anchor a grid (pose 0 must be finite).
     Returns (grid index per step ``(T,)``, anchor pose index per grid ``(G,)`` (-1 unused),
     overflow flag).
     """
     poses = _check_poses(poses)
+    T = poses.shape[0]
+    can = _check_anchor_steps(anchor_steps, T)
     G = spec.max_grids
     bx = spec.keep_box
 
     def step(carry, tp):
-        g, anchor, anchors, over = carry
-        t, pose = tp
+        g, anchor, a_idx, last, last_pose, anchors, over = carry
+        t, pose, ok = tp
+        finite = jnp.all(jnp.isfinite(pose[:3]))  # a NaN pose anchors nothing
+        take = ok & finite
+        last = jnp.where(take, t, last)
+        last_pose = jnp.where(take, pose, last_pose)
         loc = se2_between(anchor[:3], pose[:3])
         inside = (loc[0] >= bx[0]) & (loc[0] <= bx[1]) & (loc[1] >= bx[2]) & (loc[1] <= bx[3])
-        leave = ~inside & jnp.all(jnp.isfinite(pose[:3]))  # a NaN pose anchors nothing
+        leave = ~inside & finite & (last > a_idx)
         new = leave & (g + 1 < G)
         over = over | (leave & (g + 1 >= G))
         g = jnp.where(new, g + 1, g)
-        anchor = jnp.where(new, pose, anchor)
-        anchors = anchors.at[g].set(jnp.where(new, t, anchors[g]))
-        return (g, anchor, anchors, over), g
+        anchor = jnp.where(new, last_pose, anchor)
+        a_idx = jnp.where(new, last, a_idx)
+        anchors = anchors.at[g].set(jnp.where(new, last, anchors[g]))
+        return (g, anchor, a_idx, last, last_pose, anchors, over), g
 
     anchors0 = jnp.full(G, -1).at[0].set(0)
-    T = poses.shape[0]
-    (_, _, anchors, over), gs = jax.lax.scan(
-        step, (jnp.array(0), poses[0], anchors0, jnp.array(False)), (jnp.arange(T), poses))
+    zero = jnp.array(0)
+    (*_, anchors, over), gs = jax.lax.scan(
+        step, (zero, poses[0], zero, zero, poses[0], anchors0, jnp.array(False)),
+        (jnp.arange(T), poses, can))
     return gs, anchors, over
 
 
@@ -266,8 +289,10 @@ def insert_points(grids: SubGrids, spec: GridSpec, g: Int[Array, ""],
 def build_subgrids(poses: Float[Array, "T 5"], points: Float[Array, "T P 3"],
                    valid: Bool[Array, "T P"], point_class: Int[Array, "T P"],
                    point_cost: Float[Array, "T P"], spec: GridSpec = GridSpec(),
-                   config: TraversabilityConfig = TraversabilityConfig()) -> SubGrids:
-    """Sub-grids of a whole run (the Fig. 10 loop): :func:`assign_subgrids`, then every time
+                   config: TraversabilityConfig = TraversabilityConfig(),
+                   anchor_steps: Bool[Array, "T"] | None = None) -> SubGrids:
+    """Sub-grids of a whole run (the Fig. 10 loop): :func:`assign_subgrids` (with
+    ``anchor_steps``, the poses that may anchor a grid: the SAM poses), then every time
     step's points go into its sub-grid with the obstacle-ahead test against what earlier
     steps stored. ``points`` of step ``t`` were made with ``poses[t]`` (all lasers of the
     step stacked along ``P``).
@@ -286,7 +311,7 @@ def build_subgrids(poses: Float[Array, "T 5"], points: Float[Array, "T P 3"],
     for name, arr in (("valid", valid), ("point_class", point_class), ("point_cost", point_cost)):
         if jnp.shape(arr) != (T, P):
             raise ValueError(f"build_subgrids: {name} shape {jnp.shape(arr)}, expected ({T}, {P})")
-    gs, anchors, over = assign_subgrids(poses, spec)
+    gs, anchors, over = assign_subgrids(poses, spec, anchor_steps)
     anchor_poses = poses[jnp.clip(anchors, 0)]
     empty = _empty_heights(spec)
 

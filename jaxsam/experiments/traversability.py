@@ -508,8 +508,14 @@ def _data_xlim(observed, ms: G.MapSpec, margin: float = 1.0):
     cols = np.nonzero(np.asarray(observed).any(axis=1))[0]
     if cols.size == 0:
         return ms.extent[0], ms.extent[1]
-    return (max(ms.extent[0], ms.x0 + cols[0] * ms.cell - margin),
-            min(ms.extent[1], ms.x0 + (cols[-1] + 1) * ms.cell + margin))
+    lo = max(ms.extent[0], ms.x0 + cols[0] * ms.cell - margin)
+    hi = min(ms.extent[1], ms.x0 + (cols[-1] + 1) * ms.cell + margin)
+    short = (ms.extent[3] - ms.extent[2]) - (hi - lo)  # at least as wide as the map is tall
+    if short > 0:
+        lo, hi = lo - 0.5 * short, hi + 0.5 * short
+        lo, hi = (ms.extent[0], hi + ms.extent[0] - lo) if lo < ms.extent[0] else (lo, hi)
+        lo, hi = (lo - (hi - ms.extent[1]), ms.extent[1]) if hi > ms.extent[1] else (lo, hi)
+    return max(lo, ms.extent[0]), hi
 
 
 def plot_maps(panels, ms: G.MapSpec, path, xlim=None):
@@ -530,7 +536,7 @@ def plot_maps(panels, ms: G.MapSpec, path, xlim=None):
     ncol = 2 if len(panels) > 1 else 1
     nrow = int(np.ceil(len(panels) / ncol))
     w = 7.0
-    h = 0.86 * w * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 0.9
+    h = 0.86 * w * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 1.1
     fig, axes = plt.subplots(nrow, ncol, figsize=(w * ncol + 0.6, h * nrow + 0.7), squeeze=False)
     has_feat = has_box = False
     for ax, (title, cls, boxes, *feat) in zip(axes.ravel(), panels):
@@ -538,15 +544,15 @@ def plot_maps(panels, ms: G.MapSpec, path, xlim=None):
                   vmax=3.5, interpolation="nearest", aspect="equal")
         if feat and feat[0] is not None and np.any(np.asarray(feat[0]) >= 0):
             i, j = np.nonzero(np.asarray(feat[0]) >= 0)  # Features layer: cells with a landmark
-            ax.plot(ms.x0 + (i + 0.5) * ms.cell, ms.y0 + (j + 0.5) * ms.cell, "P", color="#3b3bd6",
-                    ms=7, mec="k", mew=0.5)
+            ax.plot(ms.x0 + (i + 0.5) * ms.cell, ms.y0 + (j + 0.5) * ms.cell, "o", mfc="none",
+                    mec="#2b2bd6", ms=9, mew=1.2)
             has_feat = True
         for poly in boxes or ():
             ax.add_patch(Polygon(poly, closed=True, fill=False, lw=0.7, ec="#222222", alpha=0.7))
             has_box = True
         ax.set_xlim(*xlim)
         ax.set_ylim(*ylim)
-        ax.set_title("\n".join(textwrap.wrap(title, 70)), fontsize=9)
+        ax.set_title("\n".join(textwrap.wrap(title, 80)), fontsize=9)
         ax.set_ylabel("y (m)")
         ax.set_xlabel("x (m)")
     for ax in axes.ravel()[len(panels):]:
@@ -555,8 +561,8 @@ def plot_maps(panels, ms: G.MapSpec, path, xlim=None):
     if has_box:
         handles.append(Patch(fill=False, edgecolor="#222222", label="sub-grid world (at its anchor)"))
     if has_feat:
-        handles.append(Line2D([], [], ls="", marker="P", color="#3b3bd6", mec="k", mew=0.5, ms=7,
-                              label="SAM landmark (Features layer)"))
+        handles.append(Line2D([], [], ls="", marker="o", mfc="none", mec="#2b2bd6", ms=9, mew=1.2,
+                              label="SAM landmark estimate (Features layer)"))
     fig.legend(handles=handles, loc="upper center", ncol=len(handles), fontsize=9, frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / (h * nrow + 0.7)))
     save_figure(fig, path)
@@ -779,16 +785,21 @@ def run(args) -> int:
 
     boxes = subgrid_polygons(anchors_after, spec)
     truth_show = np.where(observed, truth_cls, G.UNKNOWN)
-    xlim = _data_xlim(observed, ms)
+    xlim = _data_xlim(observed | (np.asarray(shared.classes) != G.UNKNOWN), ms)
     plot_maps([("ground truth (cells the lasers saw)", truth_show, None),
-               ("P: merged sub-grids (vertical-EKF z, pitch; x, y, psi from C-SAM); outlines: "
-                "sub-grids at their re-solved anchors; +: SAM landmarks (Features layer)",
+               ("P's merged sub-grids at their re-solved C-SAM anchors (z, pitch: vertical EKF)",
                 maps["ekf"].classes, boxes, maps["ekf"].features),
                ("P with flat-ground poses (level vehicle)", maps["flat"].classes, None),
                ("P with IMU-only pitch", maps["imu"].classes, None)], ms, out / "maps.png", xlim)
+    e0 = cs.info["alignment_first_rendezvous_error_xy_m_psi_deg"]
+    e1 = cs.info["alignment_error_xy_m_psi_deg"]
     plot_maps([("P's own map (vertical EKF, C-SAM)", maps["ekf"].classes, None),
-               ("Q's sub-grids drawn in P's frame through the C-SAM alignment (outlines: Q's "
-                "sub-grids)", shared.classes, subgrid_polygons(anchors_q, spec))],
+               (f"Q's sub-grids in P's frame through the joint C-SAM alignment and re-solved anchors "
+                f"(alignment error {e1[2]:+.2f} deg); agreement with P {float(agreement):.3f}",
+                shared.classes, subgrid_polygons(anchors_q, spec)),
+               (f"before the joint solve: Q's own anchors, alignment from the first rendezvous "
+                f"(error {e0[2]:+.2f} deg); agreement {float(agreement0):.3f}",
+                shared0.classes, subgrid_polygons(anchors_q0, spec))],
               ms, out / "shared_map.png", xlim)
     plot_z(maps["ekf"].z, ms, out / "z_layer.png", "Z layer (mean height, vertical-EKF poses)", xlim)
     write_json(out / "metrics.json", metrics)

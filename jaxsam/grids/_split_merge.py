@@ -194,8 +194,10 @@ def split_and_merge(points: Float[Array, "N 2"], valid: Bool[Array, "N"] | None 
         return prev_b, next_b
 
     def split_step(state):
-        brk, _, it = state
-        prev_b, next_b = neighbours(brk)
+        # prev_b / next_b: the break at or before / at or after each point (a break is its
+        # own). Each set gains at most one break per pass, so they are updated in place
+        # instead of re-scanned.
+        brk, prev_b, next_b, _, it = state
         pa = p[jnp.clip(prev_b, 0, N - 1)]
         pb = p[jnp.clip(next_b, 0, N - 1)]
         d = _chord_distance(p, pa, pb)
@@ -205,18 +207,22 @@ def split_and_merge(points: Float[Array, "N 2"], valid: Bool[Array, "N"] | None 
         dmax = jax.ops.segment_max(d, seg, num_segments=N, indices_are_sorted=True)
         cand = interior & (d > config.split_tol) & (d >= dmax[seg])
         first = jax.ops.segment_min(jnp.where(cand, idx, N), seg, num_segments=N,
-                                    indices_are_sorted=True)
-        new = cand & (idx == first[seg])
+                                    indices_are_sorted=True)[seg]
         # Too long and straight: split at the middle point.
-        has_new = jax.ops.segment_max(new.astype(jnp.int32), seg, num_segments=N,
-                                      indices_are_sorted=True)[seg] > 0
         chord = jnp.sqrt(jnp.sum((pb - pa) ** 2, axis=-1) + 1e-300)
         mid = (prev_b + next_b) // 2
-        new = new | (interior & ~has_new & (chord > config.max_length) & (idx == mid))
-        return brk | new, jnp.any(new), it + 1
+        long_ok = interior & (chord > config.max_length)
+        q = jnp.where(first < N, first, jnp.where(long_ok, mid, -1))  # the set's new break
+        q = jnp.where(interior, q, -1)
+        new = idx == q
+        prev_b = jnp.where((q >= 0) & (q <= idx), q, prev_b)
+        next_b = jnp.where((q >= 0) & (q >= idx), q, next_b)
+        return brk | new, prev_b, next_b, jnp.any(new), it + 1
 
-    is_break, _, _ = jax.lax.while_loop(lambda s: s[1] & (s[2] < N), split_step,
-                                        (is_break, jnp.array(True), jnp.array(0)))
+    prev0, next0 = neighbours(is_break)
+    is_break, _, _, _, _ = jax.lax.while_loop(
+        lambda s: s[3] & (s[4] < N), split_step,
+        (is_break, prev0, next0, jnp.array(True), jnp.array(0)))
 
     # Prefix moments of the valid points: moments of [s, e] = P[e + 1] - P[s].
     w = inside.astype(float)
@@ -251,7 +257,15 @@ def split_and_merge(points: Float[Array, "N 2"], valid: Bool[Array, "N"] | None 
         merge = interior & no_gap & short & (worst <= config.merge_tol)
         return jnp.where(merge, s, b), merge
 
-    _, merged = jax.lax.scan(merge_step, blist[0], jnp.arange(1, K))
+    # Slots k >= m - 1 never merge, so the loop stops there (under vmap: at the batch's
+    # largest m, typically far below K; same result as scanning all K - 1 slots).
+    def merge_body(state):
+        k, s, merged = state
+        s, mk = merge_step(s, k)
+        return k + 1, s, merged.at[k - 1].set(mk)
+
+    _, _, merged = jax.lax.while_loop(lambda st: (st[0] < K) & (st[0] + 1 < m), merge_body,
+                                      (jnp.array(1), blist[0], jnp.zeros(K - 1, bool)))
     # merged[k - 1] says break slot k is removed.
     drop_idx = jnp.where(merged, blist[1:K], N)
     is_break = is_break & ~jnp.zeros(N, bool).at[drop_idx].set(True, mode="drop")

@@ -632,7 +632,10 @@ def run(args) -> int:
     out = out_dir(args.out)
     key = jax.random.PRNGKey(args.seed)
     k_ter, k_sim, k_lm, k_sam = jax.random.split(key, 4)
-    sam_every = max(1, int(round(args.sam_dt / args.dt)))
+    if not (args.dt > 0 and args.sam_dt >= args.dt and args.duration > 0):
+        raise ValueError(f"traversability: need dt > 0, sam-dt >= dt and duration > 0, got dt={args.dt}, "
+                         f"sam-dt={args.sam_dt}, duration={args.duration}")
+    sam_every = int(round(args.sam_dt / args.dt))
     log(f"traversability: scenario {args.scenario}, {args.duration:g} s at {args.speed:g} m/s, "
         f"dt {args.dt:g} s, {args.beams} beams, a SAM pose every {sam_every} scans")
     terrain, landmarks = make_terrain(k_ter, args.scenario, args.undulation)

@@ -349,8 +349,9 @@ class CsamRun(NamedTuple):
     info: dict
 
 
-#: The road vehicle's horizontal sensors: wheel odometry with a fibre-optic-class gyro, and a
-#: horizontal laser scanner detecting poles (cm in range, 0.5 deg in bearing).
+#: The road vehicle's horizontal sensors: wheel odometry with a MEMS gyro (0.005 rad/s over a
+#: 1 s SAM step, i.e. 0.29 deg/sqrt(s) angle random walk), and a horizontal laser scanner
+#: detecting poles (3 cm in range, 0.5 deg in bearing, 12 m).
 ROAD_SENSOR = HorizontalSensor(sigma_v=0.02, sigma_vlat=0.01, sigma_omega=0.005, sigma_r=0.03,
                                sigma_beta=float(np.deg2rad(0.5)), max_range=12.0)
 

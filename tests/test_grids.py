@@ -261,7 +261,8 @@ def test_malformed_scans_do_not_crash(flat_run):
         G.GridSpec(keep_box=(1.0, 2.0, -1.0, 1.0))
 
 
-def test_build_subgrids_equals_step_by_step_insertion():
+@pytest.mark.parametrize("sam_every", [1, 4])
+def test_build_subgrids_equals_step_by_step_insertion(sam_every):
     rng = np.random.default_rng(5)
     Tn, P = 40, 400
     t = np.linspace(0, 6, Tn)
@@ -277,8 +278,11 @@ def test_build_subgrids_equals_step_by_step_insertion():
     cost = rng.random((Tn, P))
     spec = G.GridSpec(cell=0.1, nx=40, ny=60, x0=-1.0, y0=-3.0, keep_box=(-0.5, 1.0, -0.5, 0.5),
                       max_grids=8)
-    fast = jax.jit(G.build_subgrids, static_argnums=5)(poses, pts, valid, cls, cost, spec)
-    gs, anchors, _ = G.assign_subgrids(poses, spec)
+    can = jnp.asarray(np.arange(Tn) % sam_every == 0)  # poses that may anchor (SAM poses)
+    fast = jax.jit(G.build_subgrids, static_argnums=5)(poses, pts, valid, cls, cost, spec,
+                                                       G.TraversabilityConfig(), can)
+    gs, anchors, _ = G.assign_subgrids(poses, spec, can)
+    assert np.all(np.asarray(anchors)[np.asarray(anchors) >= 0] % sam_every == 0)
     slow = G.empty_subgrids(spec)
     slow = slow.__class__(**{**{f: getattr(slow, f) for f in slow.__dataclass_fields__},
                              "anchor_index": anchors})

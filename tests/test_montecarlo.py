@@ -92,14 +92,21 @@ def test_kalman_steps_equal_exact_kf():
     np.testing.assert_allclose(Ps, np.stack([r[1] for r in ref]), rtol=1e-9, atol=1e-12)
 
 
-def _linear_slam(key, K=12, M=4):
-    """Heading known and noise-free: the SLAM problem is linear-Gaussian in positions."""
+def _linear_slam(key, K=12, M=4, repeat_first=False):
+    """Heading known and noise-free: the SLAM problem is linear-Gaussian in positions.
+    ``repeat_first``: every landmark is observed twice in the epoch of its first sighting
+    (two independent measurements) and landmark 1 a third time."""
     lm = np.array([[2.0, 1.5], [4.0, -1.0], [6.5, 1.0], [9.0, -0.5]])[:M]
     truth = np.stack([np.arange(K) * 1.0, 0.1 * np.sin(np.arange(K)), np.zeros(K)], 1)
     d = np.hypot(lm[None, :, 0] - truth[:, None, 0], lm[None, :, 1] - truth[:, None, 1])
     vis = d < 3.0
     vis[0] = False
     p, l = np.nonzero(vis)
+    if repeat_first:
+        first = np.array([np.nonzero(l == i)[0][0] for i in range(M)])
+        extra = np.concatenate([first, first[1:2]])
+        order = np.argsort(np.concatenate([np.arange(p.size), extra]), kind="stable")
+        p, l = np.concatenate([p, p[extra]])[order], np.concatenate([l, l[extra]])[order]
     layout = make_layout(np.zeros(3), lm, p, l, K, 1.0)
     k1, k2 = jax.random.split(key)
     s_inc = np.array([0.1, 0.05])
@@ -147,9 +154,14 @@ def _batch_linear_posterior(layout, trial, Sig, Rz, k):
     return x[2 * k - 2:2 * k], C[2 * k - 2:2 * k, 2 * k - 2:2 * k], lm, lmc, seen
 
 
-@pytest.mark.parametrize("fej", [False, True])
-def test_ekf_slam_on_linear_model_equals_exact_posterior(fej):
-    layout, trial, Sig, Rz = _linear_slam(jax.random.PRNGKey(3))
+@pytest.mark.parametrize("fej,repeat", [(False, False), (True, False), (False, True), (True, True)])
+def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat):
+    """Also with a landmark seen several times in the epoch of its first sighting (the
+    first row initialises it, the others update it: the exact posterior uses them all)."""
+    layout, trial, Sig, Rz = _linear_slam(jax.random.PRNGKey(3), repeat_first=repeat)
+    if repeat:
+        assert np.all(layout.slot_first.sum() == layout.num_landmarks)
+        assert np.bincount(layout.obs_landmark[layout.obs_pose == layout.first_seen[layout.obs_landmark]]).min() >= 2
     M = layout.num_landmarks
 
     def outputs(k, st, nis, dof):
@@ -167,6 +179,132 @@ def test_ekf_slam_on_linear_model_equals_exact_posterior(fej):
             np.testing.assert_allclose(P[3 + 2 * i:5 + 2 * i, 3 + 2 * i:5 + 2 * i], lmc[i], atol=1e-12)
         unseen = np.setdiff1d(np.arange(M), seen)
         assert np.all(m[3 + 2 * unseen] == 0.0)
+
+
+def _dense_numpy_ekf(layout, trial, fej):
+    """Textbook dense EKF SLAM in NumPy (full F, H, G matrices, one epoch at a time):
+    predict; update with the landmarks seen before; augment with first sightings; update
+    with further sightings in that epoch. Returns the means and covariances per epoch."""
+    M = layout.num_landmarks
+    n = 3 + 2 * M
+    m, P = np.zeros(n), np.zeros((n, n))
+    m[:3] = np.asarray(layout.x0)
+    prev, first = m[:3].copy(), np.zeros((M, 2))
+    inc, Sig = np.asarray(trial.increments), np.asarray(trial.increment_cov)
+    Z, RZ = np.asarray(trial.obs_z), np.asarray(trial.obs_cov)
+    rot = lambda a: np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    seen = np.zeros(M, bool)
+    out = []
+
+    def update(m, P, rows):
+        if not rows:
+            return m, P
+        x = m[:3]
+        H = np.zeros((2 * len(rows), n))
+        nu = np.zeros(2 * len(rows))
+        R = np.zeros((2 * len(rows), 2 * len(rows)))
+        for r, o in enumerate(rows):
+            i = layout.obs_landmark[o]
+            li = m[3 + 2 * i:5 + 2 * i]
+            lin = first[i] if fej else li
+            Rt = rot(x[2]).T
+            d = lin - x[:2]
+            H[2 * r:2 * r + 2, :2] = -Rt
+            H[2 * r:2 * r + 2, 2] = [-np.sin(x[2]) * d[0] + np.cos(x[2]) * d[1], -(np.cos(x[2]) * d[0] + np.sin(x[2]) * d[1])]
+            H[2 * r:2 * r + 2, 3 + 2 * i:5 + 2 * i] = Rt
+            nu[2 * r:2 * r + 2] = Z[o] - Rt @ (li - x[:2])
+            R[2 * r:2 * r + 2, 2 * r:2 * r + 2] = RZ[o]
+        S = H @ P @ H.T + R
+        Kg = P @ H.T @ np.linalg.inv(S)
+        m = m + Kg @ nu
+        m[2] = (m[2] + np.pi) % (2 * np.pi) - np.pi
+        return m, P - Kg @ S @ Kg.T
+
+    for k in range(1, layout.num_epochs):
+        x = m[:3].copy()
+        c, s_ = np.cos(x[2]), np.sin(x[2])
+        xn = np.array([x[0] + c * inc[k - 1, 0] - s_ * inc[k - 1, 1], x[1] + s_ * inc[k - 1, 0] + c * inc[k - 1, 1],
+                       x[2] + inc[k - 1, 2]])
+        xn[2] = (xn[2] + np.pi) % (2 * np.pi) - np.pi
+        ref = prev if fej else x
+        Fm = np.eye(n)
+        Fm[0, 2], Fm[1, 2] = -(xn[1] - ref[1]), xn[0] - ref[0]
+        R3 = np.eye(3)
+        R3[:2, :2] = rot(x[2])
+        Qm = np.zeros((n, n))
+        Qm[:3, :3] = R3 @ Sig[k - 1] @ R3.T
+        P = Fm @ P @ Fm.T + Qm
+        m[:3] = xn
+        prev = xn.copy()
+        obs = list(np.nonzero(layout.obs_pose == k)[0])
+        old = [o for o in obs if seen[layout.obs_landmark[o]]]
+        m, P = update(m, P, old)
+        rest = []
+        for o in obs:
+            i = layout.obs_landmark[o]
+            if seen[i]:
+                if o not in old:
+                    rest.append(o)
+                continue
+            x = m[:3]
+            Rw = rot(x[2])
+            G = np.zeros((2, n))
+            G[:, :2] = np.eye(2)
+            G[:, 2] = [-np.sin(x[2]) * Z[o, 0] - np.cos(x[2]) * Z[o, 1], np.cos(x[2]) * Z[o, 0] - np.sin(x[2]) * Z[o, 1]]
+            m[3 + 2 * i:5 + 2 * i] = x[:2] + Rw @ Z[o]
+            first[i] = m[3 + 2 * i:5 + 2 * i]
+            GP = G @ P
+            P[3 + 2 * i:5 + 2 * i, :] = GP
+            P[:, 3 + 2 * i:5 + 2 * i] = GP.T
+            P[3 + 2 * i:5 + 2 * i, 3 + 2 * i:5 + 2 * i] = GP @ G.T + Rw @ RZ[o] @ Rw.T
+            seen[i] = True
+        m, P = update(m, P, rest)
+        out.append((m.copy(), P.copy()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def tiny_bailey():
+    sc = make_scenario("bailey", max_epochs=40)
+    return sc, jax.jit(sc.simulate)(jax.random.PRNGKey(4))
+
+
+@pytest.mark.parametrize("fej", [False, True])
+@pytest.mark.parametrize("repeat", [False, True])
+def test_ekf_equals_dense_numpy_ekf(tiny_bailey, fej, repeat):
+    """The gather/scatter EKF equals the dense textbook EKF on a small Bailey case to 1e-10
+    (``repeat``: every observation of one epoch in three duplicated, as repeated sightings)."""
+    sc, trial = tiny_bailey
+    L = sc.layout
+    if repeat:
+        rng = np.random.default_rng(0)
+        dup = np.sort(rng.choice(L.obs_pose.size, L.obs_pose.size // 3, replace=False))
+        idx = np.sort(np.concatenate([np.arange(L.obs_pose.size), dup]), kind="stable")
+        L = make_layout(L.x0, L.landmarks, L.obs_pose[idx], L.obs_landmark[idx], L.num_epochs, L.dt)
+        z = trial.obs_z[idx] + 0.01 * jnp.asarray(rng.normal(size=(idx.size, 2)))
+        trial = trial._replace(obs_z=z, obs_cov=trial.obs_cov[idx])
+    out = jax.jit(lambda t: ekf_slam(L, t, fej=fej, outputs=lambda k, st, a, b: (st.mean, st.cov))[1])(trial)
+    ref = _dense_numpy_ekf(L, trial, fej)
+    np.testing.assert_allclose(out[0], np.stack([r[0] for r in ref]), rtol=0, atol=1e-10)
+    np.testing.assert_allclose(out[1], np.stack([r[1] for r in ref]), rtol=0, atol=1e-10)
+    assert np.max(np.abs(out[1])) > 1e-3   # not trivially zero
+
+
+def test_make_layout_one_first_sighting_per_landmark():
+    """A landmark seen twice in its first epoch has exactly one first-sighting slot (the
+    first row); the other is a repeat that the EKF applies as an update."""
+    from jaxsam.montecarlo.ekf import repeat_slots
+    L = make_layout(np.zeros(3), np.array([[1.0, 0.0], [2.0, 1.0], [5.0, 5.0]]),
+                    [1, 1, 1, 2, 2, 2], [0, 1, 0, 1, 2, 2], 4, 1.0)
+    np.testing.assert_array_equal(L.first_seen, [1, 1, 2])
+    np.testing.assert_array_equal(L.slot_first[1], [True, True, False])
+    np.testing.assert_array_equal(L.slot_first[2], [False, True, False])
+    np.testing.assert_array_equal(repeat_slots(L)[1], [False, False, True])
+    np.testing.assert_array_equal(repeat_slots(L)[2], [False, False, True])
+    assert L.slot_first.sum() == L.num_landmarks
+    init = dead_reckoning_init(L, SlamTrial(jnp.zeros((4, 3)), jnp.zeros((3, 3)), jnp.zeros((3, 3, 3)),
+                                            jnp.arange(12.0).reshape(6, 2), jnp.zeros((6, 2, 2))))
+    np.testing.assert_allclose(init.points, [[0.0, 1.0], [2.0, 3.0], [8.0, 9.0]])   # rows 0, 1, 4
 
 
 def test_linear_gaussian_nees_averages_to_dimension():
@@ -229,11 +367,14 @@ def test_runner_independent_of_batch_and_process_split(tiny_csam):
     from jaxsam.montecarlo.estimators import make_trial_fn
     fn = make_trial_fn(tiny_csam, "ekf")
     key = jax.random.PRNGKey(5)
-    full = monte_carlo(fn, key, 6, batch_per_device=4, progress=False)
+    full = monte_carlo(fn, key, 6, batch_per_device=4, progress=False, chunk=1)
     parts = [monte_carlo(fn, key, 6, batch_per_device=3, progress=False, process_index=p, process_count=2,
-                         gather=False) for p in range(2)]
+                         gather=False, chunk=1) for p in range(2)]
+    wide = monte_carlo(fn, key, 6, batch_per_device=6, progress=False)     # one vmap of 6
     for name in ("nees_pose", "nees_landmarks", "ate", "nis"):
+        # the same vmap width per run: bitwise; another width: equal to rounding
         np.testing.assert_array_equal(np.concatenate([p[name] for p in parts]), full[name])
+        np.testing.assert_allclose(wide[name], full[name], rtol=1e-9, atol=1e-12)
     assert full["nees_pose"].shape == (6, 29)
     with pytest.raises(ValueError, match="num_runs"):
         monte_carlo(fn, key, 0)

@@ -29,10 +29,11 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..geometry import compose, inverse_transform_point, rotation, transform_point, wrap_angle
 
-__all__ = ["kalman_predict", "kalman_update", "ekf_slam", "FilterState", "default_outputs"]
+__all__ = ["kalman_predict", "kalman_update", "ekf_slam", "FilterState", "default_outputs", "repeat_slots"]
 
 
 def kalman_predict(mean, cov, F, Q, new_mean=None):
@@ -83,19 +84,51 @@ def default_outputs(k, state: FilterState, nis, nis_dof):
     return dict(pose=state.mean[:3], pose_cov=state.cov[:3, :3], nis=nis, nis_dof=nis_dof)
 
 
-_J = jnp.array([[0.0, -1.0], [1.0, 0.0]])
+_J = np.array([[0.0, -1.0], [1.0, 0.0]])  # numpy: no backend start at import
 
 
 def _obs_jac(x, l):
-    return jax.jacfwd(inverse_transform_point, argnums=(0, 1))(x, l)
+    """``h(x, l) = R(psi)^T (l - p)`` (eq. 13) and its Jacobians ``(2, 3)``, ``(2, 2)``."""
+    c, s = jnp.cos(x[2]), jnp.sin(x[2])
+    d0, d1 = l[0] - x[0], l[1] - x[1]
+    h0, h1 = c * d0 + s * d1, -s * d0 + c * d1
+    Rt = jnp.stack([jnp.stack([c, s]), jnp.stack([-s, c])])
+    return jnp.concatenate([-Rt, jnp.stack([h1, -h0])[:, None]], 1), Rt
 
 
 def _init_jac(x, z):
-    return jax.jacfwd(transform_point, argnums=0)(x, z)
+    """``d(p + R(psi) z)/dx`` ``(2, 3)``: ``[I, J R(psi) z]``."""
+    return jnp.concatenate([jnp.eye(2), (_J @ rotation(x[2]) @ z)[:, None]], 1)
+
+
+def _block_diag(blocks):
+    """``(V, 2, 2)`` -> the ``(2V, 2V)`` block-diagonal matrix."""
+    V = blocks.shape[0]
+    return jnp.einsum("vab,vw->vawb", blocks, jnp.eye(V)).reshape(2 * V, 2 * V)
+
+
+def repeat_slots(layout):
+    """``(K, V)``: slots that observe a landmark again *in the epoch of its first sighting*
+    (after the slot that initialises it). They are applied as a second update after the
+    augmentation. Numpy for a concrete layout, ``jnp`` when the layout is traced."""
+    xp = np if isinstance(layout.slot_obs, np.ndarray) else jnp
+    so = layout.slot_obs
+    ep = xp.asarray(layout.obs_pose)[so]
+    first = xp.asarray(layout.first_seen)[xp.asarray(layout.obs_landmark)[so]]
+    return xp.asarray(layout.slot_mask) & ~xp.asarray(layout.slot_first) & (ep == first)
 
 
 def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outputs):
     """Run the EKF (``fej=False``) or the FEJ-EKF (``fej=True``) over one trial.
+
+    Per epoch: predict; one batched update with the landmarks seen before this epoch;
+    augmentation with the first sightings; and, only if the layout has any, a second
+    batched update with further sightings of a landmark in the epoch of its first one
+    (:func:`repeat_slots`). The observation Jacobian is never formed densely: the update
+    gathers the pose columns and the observed landmarks' columns of ``P`` (``P H^T`` in
+    ``O(n V)``), the gain update is the rank-``2V`` ``P - (P H^T) S^-1 (P H^T)^T``, and the
+    augmentation scatters the new rows/columns ``G_x P_x.`` and blocks (``.at[].add``).
+    Float64, one ``lax.scan``, vmap-able over trials.
 
     Args:
         layout: :class:`jaxsam.montecarlo.scenarios.SlamLayout` (static association).
@@ -114,7 +147,14 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
     slot_obs = jnp.asarray(layout.slot_obs)
     slot_mask = jnp.asarray(layout.slot_mask, dtype=jnp.float64)
     slot_first = jnp.asarray(layout.slot_first, dtype=jnp.float64)
-    eye_m = jnp.eye(M)
+    rep = repeat_slots(layout)
+    has_repeat = bool(np.any(rep)) if isinstance(rep, np.ndarray) else True
+    slot_rep = jnp.asarray(rep, dtype=jnp.float64)
+    ar2 = jnp.arange(2)
+
+    def columns(oi):
+        lid = obs_lm[oi]                                         # (V,)
+        return lid, (3 + 2 * lid[:, None] + ar2[None, :]).reshape(-1)   # (V,), (2V,)
 
     def predict(state, z, Sig):
         m, P = state.mean, state.cov
@@ -124,66 +164,74 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         F = jnp.eye(3).at[:2, 2].set(_J @ (xn[:2] - ref[:2]))
         R3 = jnp.eye(3).at[:2, :2].set(rotation(x[2]))
         Q = R3 @ Sig @ R3.T
-        top = F @ P[:3, :]
-        P = P.at[:3, :].set(top)
+        P = P.at[:3, :].set(F @ P[:3, :])
         P = P.at[:, :3].set(P[:, :3] @ F.T)
-        P = P.at[:3, :3].add(Q)
-        P = 0.5 * (P + P.T)
+        Pxx = P[:3, :3] + Q
+        P = P.at[:3, :3].set(0.5 * (Pxx + Pxx.T))
         return FilterState(m.at[:3].set(xn), P, xn, state.first_lm)
 
     def update(state, oi, act, z, Rz):
-        """Re-observed landmarks (slots ``act`` = 1)."""
+        """Batched update with the slots ``act`` = 1 (others: ``H = 0``, ``nu = 0``, ``R = I``)."""
         m, P = state.mean, state.cov
         x = m[:3]
-        lid = obs_lm[oi]                                    # (V,)
-        lms = m[3:].reshape(M, 2)[lid]                      # (V, 2) current estimates
+        lid, cf = columns(oi)
+        lms = m[cf].reshape(V, 2)                           # current estimates
         lin_l = state.first_lm[lid] if fej else lms
         zhat = jax.vmap(inverse_transform_point, in_axes=(None, 0))(x, lms)
         Hx, Hl = jax.vmap(_obs_jac, in_axes=(None, 0))(x, lin_l)   # (V,2,3), (V,2,2)
-        sel = eye_m[lid] * act[:, None]                     # (V, M)
-        H_l = jnp.einsum("vab,vm->vamb", Hl, sel).reshape(2 * V, 2 * M)
-        H = jnp.concatenate([Hx.reshape(2 * V, 3), H_l], 1)
-        nu = (z - zhat).reshape(-1)
-        R = jax.scipy.linalg.block_diag(*[Rz[i] for i in range(V)]) if V <= 1 else \
-            jnp.einsum("vab,vw->vawb", Rz, jnp.eye(V)).reshape(2 * V, 2 * V)
-        mask = jnp.repeat(act, 2)
-        m, P, nis = kalman_update(m, P, nu, H, R, mask)
+        a = act[:, None, None]
+        Hx, Hl = Hx * a, Hl * a
+        PHt = (jnp.einsum("nb,vab->nva", P[:, :3], Hx)
+               + jnp.einsum("nvc,vac->nva", P[:, cf].reshape(n, V, 2), Hl)).reshape(n, 2 * V)
+        S = (jnp.einsum("vab,bq->vaq", Hx, PHt[:3])
+             + jnp.einsum("vac,vcq->vaq", Hl, PHt[cf].reshape(V, 2, 2 * V))).reshape(2 * V, 2 * V)
+        S = S + _block_diag(Rz * a + jnp.eye(2)[None] * (1.0 - a))
+        S = 0.5 * (S + S.T)
+        nu = ((z - zhat) * act[:, None]).reshape(-1)
+        c = jax.scipy.linalg.cho_factor(S, lower=True)
+        Kt = jax.scipy.linalg.cho_solve(c, PHt.T)           # (2V, n) = K^T
+        m = m + Kt.T @ nu
+        P = P - PHt @ Kt
+        nis = nu @ jax.scipy.linalg.cho_solve(c, nu)
         m = m.at[2].set(wrap_angle(m[2]))
-        return FilterState(m, P, state.prev_pred, state.first_lm), nis, 2.0 * jnp.sum(act)
+        return FilterState(m, 0.5 * (P + P.T), state.prev_pred, state.first_lm), nis, 2.0 * jnp.sum(act)
 
     def augment(state, oi, new, z, Rz):
-        """First sightings (slots ``new`` = 1): add the landmarks to the state."""
+        """First sightings (slots ``new`` = 1): add the landmarks to the state. Their rows and
+        columns of ``P`` are zero before, so the new blocks are scatter-added."""
         m, P = state.mean, state.cov
         x = m[:3]
-        lid = obs_lm[oi]
-        l_new = jax.vmap(transform_point, in_axes=(None, 0))(x, z)           # (V, 2)
-        Gx = jax.vmap(_init_jac, in_axes=(None, 0))(x, z)                   # (V, 2, 3)
+        lid, cf = columns(oi)
+        w = new[:, None]
+        l_new = jax.vmap(transform_point, in_axes=(None, 0))(x, z) * w        # (V, 2)
+        Gx = jax.vmap(_init_jac, in_axes=(None, 0))(x, z) * w[:, :, None]      # (V, 2, 3)
         Rw = rotation(x[2])
-        Rn = jnp.einsum("ab,vbc,dc->vad", Rw, Rz, Rw)                        # (V, 2, 2)
-        sel = eye_m[lid] * new[:, None]                                      # (V, M)
-        lm = m[3:].reshape(M, 2) + jnp.einsum("vm,va->ma", sel, l_new)
-        m = m.at[3:].set(lm.reshape(-1))
-        G = jnp.concatenate([(Gx * new[:, None, None]).reshape(2 * V, 3), jnp.zeros((2 * V, 2 * M))], 1)
-        GP = G @ P                                                           # (2V, n)
-        A = GP @ G.T + jnp.einsum("vab,vw->vawb", Rn * new[:, None, None], jnp.eye(V)).reshape(2 * V, 2 * V)
-        E = jnp.concatenate([jnp.zeros((3, 2 * V)),
-                             jnp.einsum("vm,ab->mavb", sel, jnp.eye(2)).reshape(2 * M, 2 * V)], 0)  # (n, 2V)
-        EGP = E @ GP
-        P = P + EGP + EGP.T + E @ A @ E.T
-        first = state.first_lm + jnp.einsum("vm,va->ma", sel, l_new)
-        return FilterState(m, 0.5 * (P + P.T), state.prev_pred, first)
+        Rn = jnp.einsum("ab,vbc,dc->vad", Rw, Rz, Rw) * w[:, :, None]          # (V, 2, 2)
+        GP = jnp.einsum("vab,bn->van", Gx, P[:3, :]).reshape(2 * V, n)
+        A = GP[:, :3] @ Gx.reshape(2 * V, 3).T
+        A = 0.5 * (A + A.T) + _block_diag(Rn)
+        P = P.at[cf, :].add(GP)
+        P = P.at[:, cf].add(GP.T)
+        P = P.at[cf[:, None], cf[None, :]].add(A)
+        m = m.at[cf].add(l_new.reshape(-1))
+        first = state.first_lm.at[lid].add(l_new)
+        return FilterState(m, P, state.prev_pred, first)
 
     def step(state, xs):
-        k, z, Sig, oi, msk, fst = xs
+        k, z, Sig, oi, msk, fst, rp = xs
         state = predict(state, z, Sig)
         oz, oc = trial.obs_z[oi], trial.obs_cov[oi]
-        state, nis, dof = update(state, oi, msk * (1.0 - fst), oz, oc)
+        state, nis, dof = update(state, oi, msk * (1.0 - fst) * (1.0 - rp), oz, oc)
         state = augment(state, oi, msk * fst, oz, oc)
+        if has_repeat:
+            state, nis2, dof2 = update(state, oi, rp, oz, oc)
+            nis, dof = nis + nis2, dof + dof2
         return state, outputs(k, state, nis, dof)
 
     x0 = jnp.asarray(layout.x0, dtype=jnp.float64)
     m0 = jnp.zeros(n).at[:3].set(x0)
     init = FilterState(m0, jnp.zeros((n, n)), x0, jnp.zeros((M, 2)))
     K = layout.num_epochs
-    xs = (jnp.arange(1, K), trial.increments, trial.increment_cov, slot_obs[1:], slot_mask[1:], slot_first[1:])
+    xs = (jnp.arange(1, K), trial.increments, trial.increment_cov, slot_obs[1:], slot_mask[1:], slot_first[1:],
+          slot_rep[1:])
     return jax.lax.scan(step, init, xs)

@@ -54,10 +54,12 @@ def filter_trial(layout, trial, fej: bool = False) -> dict:
     return out
 
 
-def sam_trial(layout, trial, epochs, linear_solver=None, solver=None) -> dict:
-    """SAM with the data up to each epoch in ``epochs`` (static ints, ascending) and metrics."""
+def sam_trial(layout, trial, epochs, linear_solver=None, solver=None, epoch_batch: int | None = 1) -> dict:
+    """SAM with the data up to each epoch in ``epochs`` (static ints, ascending) and metrics
+    (``epoch_batch``: see :func:`jaxsam.montecarlo.sam.sam_at_epochs`; default one epoch at a time)."""
     epochs = np.asarray(epochs)
-    r = sam_at_epochs(layout, trial, epochs, solver=solver, keep_poses=True, linear_solver=linear_solver)
+    r = sam_at_epochs(layout, trial, epochs, solver=solver, keep_poses=True, linear_solver=linear_solver,
+                      epoch_batch=epoch_batch)
     xt = trial.truth[epochs]
     valid = jnp.asarray(layout.first_seen)[None, :] <= jnp.asarray(epochs)[:, None]
     e = pose_error(xt, r.pose)
@@ -74,7 +76,7 @@ def sam_trial(layout, trial, epochs, linear_solver=None, solver=None) -> dict:
                 rpe_trans=tr, rpe_rot=rr, iterations=r.iterations, status=r.status, cost=r.cost)
 
 
-def make_trial_fn(scenario, estimator: str, epochs=None, linear_solver=None):
+def make_trial_fn(scenario, estimator: str, epochs=None, linear_solver=None, epoch_batch: int | None = 1):
     """``key -> metrics`` for ``estimator`` in ``("ekf", "fej", "sam")`` on ``scenario``
     (a :class:`jaxsam.montecarlo.scenarios.SlamScenario`)."""
     layout = scenario.layout
@@ -87,5 +89,6 @@ def make_trial_fn(scenario, estimator: str, epochs=None, linear_solver=None):
         ep = np.asarray(epochs)
         if ep.ndim != 1 or ep.size == 0 or np.any(np.diff(ep) <= 0) or ep.min() < 1 or ep.max() >= layout.num_epochs:
             raise ValueError(f"make_trial_fn: epochs must be ascending in 1..{layout.num_epochs - 1}, got {ep}")
-        return lambda key: sam_trial(layout, scenario.simulate(key), ep, linear_solver=linear_solver)
+        return lambda key: sam_trial(layout, scenario.simulate(key), ep, linear_solver=linear_solver,
+                                     epoch_batch=epoch_batch)
     raise ValueError(f"make_trial_fn: unknown estimator {estimator!r} (ekf, fej, sam)")

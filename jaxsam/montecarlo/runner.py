@@ -1,7 +1,9 @@
 """Monte Carlo runner: ``vmap`` over seeds, compiled batches, sharded over devices and hosts.
 
 Run ``seed`` uses the key ``jax.random.fold_in(base_key, seed)``, so every run's numbers
-depend on its seed only, never on the batch size, the number of devices or processes.
+depend on its seed only, never on the batch size, the number of devices or processes: to
+the last bit for one vmap width (``chunk`` dividing ``batch_per_device``, or the same
+``batch_per_device``), to rounding otherwise (XLA vectorises a wider vmap differently).
 
 - One process: seeds ``0..N-1`` are cut into batches of ``batch_per_device`` runs per
   device (the last batch is padded with extra seeds whose results are dropped). Each batch
@@ -17,12 +19,23 @@ depend on its seed only, never on the batch size, the number of devices or proce
   ``jax.experimental.multihost_utils.process_allgather`` (in seed order). Every process
   returns the full result, so process 0 can write the report.
 
+Inside a device the batch runs as ``lax.map(fn, keys, batch_size=chunk)`` (``chunk`` runs
+vmapped at a time; ``chunk=None``: one ``vmap`` over the whole batch), under ``shard_map`` so each
+device compiles and runs the same one-device program.
+
+CPU: XLA's intra-op thread pool buys nothing on these small matrices and, on a shared
+(overloaded) machine, its spin-waits made a Bailey EKF batch 5-100x slower run to run.
+:func:`configure_cpu` (call before JAX starts its backend; ``jaxsam consistency`` does)
+turns it off and exposes one host device per core instead, so the cores are used through
+the sharded batch axis.
+
 Progress: a ``tqdm`` bar over batches (stderr) on process 0.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from typing import Callable
 
@@ -31,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult"]
+__all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult", "configure_cpu"]
 
 
 def run_keys(base_key, seeds):
@@ -57,14 +70,59 @@ class MonteCarloResult(dict):
     runs_timed: int = 0
 
 
-def _compiled(fn: Callable, mesh: Mesh):
-    sh = NamedSharding(mesh, PartitionSpec("runs"))
-    return jax.jit(jax.vmap(fn), in_shardings=sh, out_shardings=sh)
+def configure_cpu(num_devices: int | None = None, single_thread: bool = True) -> str:
+    """Set ``XLA_FLAGS`` for Monte Carlo on CPU: ``num_devices`` host devices (default: the
+    cores this process may use) and, with ``single_thread``, no intra-op thread pool.
+
+    Only possible before JAX initialises its backend and only where ``XLA_FLAGS`` does not
+    already choose a device count; returns a line saying what was done (for the log).
+    """
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if xla_bridge.backends_are_initialized():
+        return f"configure_cpu: JAX already started, kept {jax.device_count()} device(s) (XLA_FLAGS={flags!r})"
+    if "xla_force_host_platform_device_count" in flags:
+        return f"configure_cpu: XLA_FLAGS already set by the user, kept ({flags!r})"
+    if num_devices is None:
+        num_devices = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if num_devices < 1:
+        raise ValueError(f"configure_cpu: num_devices must be >= 1, got {num_devices}")
+    add = [f"--xla_force_host_platform_device_count={int(num_devices)}"]
+    if single_thread:
+        add += ["--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1"]
+    os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
+    return f"configure_cpu: XLA_FLAGS={os.environ['XLA_FLAGS']!r}"
+
+
+_COMPILED: dict = {}
+
+
+def _compiled(fn: Callable, mesh: Mesh, chunk: int | None):
+    """``jit(shard_map(lax.map / vmap of fn))``, cached per ``(fn, devices, chunk)`` so that a
+    second :func:`monte_carlo` call with the same ``fn`` reuses the compile."""
+    ck = (fn, tuple(d.id for d in mesh.devices.flat), chunk)
+    if ck in _COMPILED:
+        return _COMPILED[ck]
+    if len(_COMPILED) > 32:
+        _COMPILED.clear()
+    spec = PartitionSpec("runs")
+    sh = NamedSharding(mesh, spec)
+
+    def local(keys):
+        if chunk is None or chunk >= keys.shape[0]:
+            return jax.vmap(fn)(keys)
+        return jax.lax.map(fn, keys, batch_size=int(chunk))
+
+    body = jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False)
+    f = _COMPILED[ck] = jax.jit(body, in_shardings=sh, out_shardings=sh)
+    return f
 
 
 def monte_carlo(fn: Callable, base_key, num_runs: int, *, batch_per_device: int = 100, devices=None,
                 progress: bool = True, desc: str = "runs", process_index: int | None = None,
-                process_count: int | None = None, gather: bool = True) -> MonteCarloResult:
+                process_count: int | None = None, gather: bool = True,
+                chunk: int | None = None) -> MonteCarloResult:
     """Run ``fn(key) -> pytree`` for seeds ``0..num_runs-1``; stack the results.
 
     Args:
@@ -79,18 +137,22 @@ def monte_carlo(fn: Callable, base_key, num_runs: int, *, batch_per_device: int 
             split by hand (then ``gather=False`` returns only this share).
         gather: gather all processes' shares (needs ``jax.distributed`` when
             ``process_count > 1``).
+        chunk: runs vmapped at a time inside a device (``lax.map`` over chunks); ``None``:
+            one ``vmap`` over the device's ``batch_per_device`` runs.
     """
     if num_runs < 1:
         raise ValueError(f"monte_carlo: num_runs must be >= 1, got {num_runs}")
     if batch_per_device < 1:
         raise ValueError(f"monte_carlo: batch_per_device must be >= 1, got {batch_per_device}")
+    if chunk is not None and chunk < 1:
+        raise ValueError(f"monte_carlo: chunk must be >= 1 or None, got {chunk}")
     pi = jax.process_index() if process_index is None else int(process_index)
     pc = jax.process_count() if process_count is None else int(process_count)
     devices = list(jax.local_devices() if devices is None else devices)
     nd = len(devices)
     bs = nd * int(batch_per_device)
     mesh = Mesh(np.asarray(devices), ("runs",))
-    f = _compiled(fn, mesh)
+    f = _compiled(fn, mesh, chunk)
     seeds = seed_share(num_runs, pi, pc)
     per = math.ceil(num_runs / pc)
     nb = max(math.ceil(per / bs), 1)

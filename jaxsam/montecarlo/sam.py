@@ -34,13 +34,20 @@ from ..horizontal.problem import Problem, Values, make_problem
 from ..horizontal.solver import LevenbergMarquardt, _marginals, _solve
 
 __all__ = ["sam_problem", "mask_to_epoch", "dead_reckoning_init", "sam_at_epochs", "SamEstimate",
-           "default_linear_solver"]
+           "default_linear_solver", "epoch_grid"]
 
 
 def _between_cov(z, Sig):
     R3 = jnp.eye(3).at[:2, :2].set(rotation(z[2]))
     C = R3.T @ Sig @ R3
     return 0.5 * (C + C.T)
+
+
+def epoch_grid(num_epochs: int, every: int) -> np.ndarray:
+    """Every ``every``-th epoch ``every, 2 every, ...`` and always the last one ``K-1``."""
+    if every < 1 or num_epochs < 2:
+        raise ValueError(f"epoch_grid: need every >= 1 and num_epochs >= 2, got {every}, {num_epochs}")
+    return np.unique(np.append(np.arange(every, num_epochs, every), num_epochs - 1))
 
 
 def dead_reckoning_init(layout, trial) -> Values:
@@ -52,8 +59,8 @@ def dead_reckoning_init(layout, trial) -> Values:
     _, xs = jax.lax.scan(step, x0, trial.increments)
     poses = jnp.concatenate([x0[None], xs], 0)
     first = np.zeros(layout.num_landmarks, np.int64)
-    obs_first = layout.obs_pose == layout.first_seen[layout.obs_landmark]
-    first[layout.obs_landmark[obs_first]] = np.nonzero(obs_first)[0]
+    ids, rows = np.unique(np.asarray(layout.obs_landmark), return_index=True)  # first row per landmark
+    first[ids] = rows
     pts = transform_point(poses[layout.obs_pose[first]], trial.obs_z[first])
     return Values(poses, pts)
 
@@ -139,8 +146,10 @@ def default_linear_solver(layout, kind: str = "auto"):
 
 
 def sam_at_epochs(layout, trial, epochs, solver=None, keep_poses: bool = False,
-                  linear_solver=None) -> SamEstimate:
-    """Solve the masked problem for each epoch in ``epochs`` (``(S,)`` ints), vmapped.
+                  linear_solver=None, epoch_batch: int | None = None) -> SamEstimate:
+    """Solve the masked problem for each epoch in ``epochs`` (``(S,)`` ints): one ``vmap``
+    over the epochs (``epoch_batch=None``) or ``lax.map`` over them, ``epoch_batch`` at a
+    time (each solve then stops at its own iteration count; faster on CPU).
 
     ``solver`` defaults to Levenberg-Marquardt (40 iterations, rtol 1e-9) with
     ``linear_solver`` (default dense Cholesky; pass ``default_linear_solver(layout)``, built
@@ -159,4 +168,7 @@ def sam_at_epochs(layout, trial, epochs, solver=None, keep_poses: bool = False,
         return SamEstimate(sol.values.poses[t], pc[0], sol.values.points, lc, sol.cost,
                            sol.iterations, sol.status, sol.values.poses if keep_poses else None)
 
-    return jax.vmap(one)(jnp.asarray(epochs))
+    ep = jnp.asarray(epochs)
+    if epoch_batch is None:
+        return jax.vmap(one)(ep)
+    return jax.lax.map(one, ep, batch_size=int(epoch_batch))

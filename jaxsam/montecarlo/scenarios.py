@@ -51,7 +51,9 @@ class SlamLayout(NamedTuple):
         slot_obs: ``(K, V)`` numpy: the observations of each epoch, padded (``V`` = most
             observations at one epoch).
         slot_mask: ``(K, V)`` numpy bool: real slots.
-        slot_first: ``(K, V)`` numpy bool: first sighting of the slot's landmark.
+        slot_first: ``(K, V)`` numpy bool: the slot holds the first observation of its
+            landmark (exactly one slot per landmark; a landmark seen again in the same epoch
+            is updated with those other slots, see :func:`jaxsam.montecarlo.ekf.repeat_slots`).
         first_seen: ``(M,)`` numpy: epoch of each landmark's first observation.
         dt: seconds between epochs.
     """
@@ -128,7 +130,11 @@ def make_layout(x0, landmarks, obs_pose, obs_landmark, num_epochs: int, dt: floa
         slot_mask[k, :n] = True
     first_seen = np.full(M, num_epochs, np.int64)
     np.minimum.at(first_seen, lm, obs_pose)
-    first_obs = obs_pose == first_seen[lm]
+    # the first sighting is ONE observation per landmark (its first row; rows are sorted by
+    # epoch): further sightings in the same epoch are updates, not initialisations
+    _, first_row = np.unique(lm, return_index=True)
+    first_obs = np.zeros(obs_pose.size, bool)
+    first_obs[first_row] = True
     slot_first = slot_mask & first_obs[slot_obs]
     return SlamLayout(jnp.asarray(x0, dtype=jnp.float64), landmarks, obs_pose.astype(np.int32),
                       lm.astype(np.int32), slot_obs, slot_mask, slot_first, first_seen, float(dt))

@@ -1,6 +1,6 @@
 """g2o benchmark files: jaxsam against GTSAM on the same file, same start, same cost function.
 
-    python benchmarks/g2o_files.py [FILE ...] [--linear-solver dense|chain|auto]
+    python benchmarks/g2o_files.py [FILE ...] [--linear-solver dense|chain|pcg|auto]
                                    [--max-iters N] [--json OUT.json] [--no-gtsam]
 
 Default files (from ``../shared/data`` or ``$JAXSAM_DATA``): Intel (``g2o/intel.g2o``),
@@ -185,7 +185,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("files", nargs="*", help="g2o files or names (%s); default all three"
                    % ", ".join(DEFAULT))
-    p.add_argument("--linear-solver", default="auto", choices=("dense", "chain", "auto"))
+    p.add_argument("--linear-solver", default="auto", choices=("dense", "chain", "pcg", "auto"))
     p.add_argument("--max-iters", type=int, default=100)
     p.add_argument("--json", help="write the figures as JSON here")
     p.add_argument("--no-gtsam", action="store_true", help="jaxsam only")

@@ -61,12 +61,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Gauss-Newton or Levenberg-Marquardt (default lm)")
     parser.add_argument("--max-iters", type=int, default=100,
                         help="maximum iterations (linear solves), default 100")
-    parser.add_argument("--linear-solver", default="auto", choices=("auto", "dense", "chain"),
+    parser.add_argument("--linear-solver", default="auto", choices=("auto", "dense", "chain", "pcg"),
                         help="linear solver of the step: 'dense' (Cholesky of the n x n normal "
                         "matrix, for small problems), 'chain' (block-tridiagonal odometry chain "
                         "+ dense Schur complement of the border: landmarks and loop-closure "
-                        "poses); 'auto' (default): dense up to %d variables, chain above (when "
-                        "jaxsam.horizontal.structured is available)" % _DENSE_MAX)
+                        "poses), 'pcg' (matrix-free conjugate gradients, block-Jacobi preconditioned: "
+                        "for pose graphs with many loop closures); 'auto' (default): dense up to "
+                        "%d variables, above it chain when its border is at most %d scalars, "
+                        "else pcg" % (_DENSE_MAX, _BORDER_MAX))
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
                         help="edges to vertex ids no VERTEX line defines: an error (default), or "
                         "create the vertices, initialised along the EDGE_SE2 spanning tree "
@@ -77,6 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------------------------------
 
 _DENSE_MAX = 3000
+_BORDER_MAX = 1000
 
 
 def _chain_schur():
@@ -94,29 +97,36 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
     Args:
         linear_solver: ``"dense"`` (``DenseCholesky``), ``"chain"`` (``ChainSchur``,
             block-tridiagonal odometry chain + dense Schur complement of the border; built
-            from ``problem``), ``"auto"`` (chain above 3000 variables when available, else
-            dense), or a linear-solver object.
+            from ``problem``), ``"auto"`` (dense up to 3000 variables; above, chain if its
+            border is at most ``_BORDER_MAX`` scalars, else pcg), ``"pcg"``
+            (``BlockJacobiPCG``, matrix-free conjugate gradients), or a linear-solver object.
         problem: the problem (needed for ``"chain"`` and ``"auto"``).
     """
-    from ..horizontal import DenseCholesky, GaussNewton, LevenbergMarquardt
+    from ..horizontal import BlockJacobiPCG, DenseCholesky, GaussNewton, LevenbergMarquardt
 
     if isinstance(linear_solver, str):
         name = "chain" if linear_solver == "structured" else linear_solver
+        if name not in ("auto", "dense", "chain", "pcg"):
+            raise ValueError(f"unknown linear solver {linear_solver!r} (dense, chain, pcg, auto)")
         cls = _chain_schur()
+        if name == "chain" and problem is None:
+            raise ValueError("make_solver: the chain linear solver needs the problem")
+        if name == "chain" and cls is None:
+            raise ValueError("--linear-solver chain: jaxsam.horizontal.structured.ChainSchur "
+                             "is not available in this version")
+        ls = None
         if name == "auto":
             n = 0 if problem is None else problem.num_variables
-            name = "chain" if (cls is not None and n > _DENSE_MAX) else "dense"
+            name = "dense"
+            if n > _DENSE_MAX:
+                ls = cls(problem) if cls is not None else None
+                name = "chain" if ls is not None and ls.num_border <= _BORDER_MAX else "pcg"
         if name == "dense":
             ls = DenseCholesky()
-        elif name == "chain":
-            if cls is None:
-                raise ValueError("--linear-solver chain: jaxsam.horizontal.structured.ChainSchur "
-                                 "is not available in this version")
-            if problem is None:
-                raise ValueError("make_solver: the chain linear solver needs the problem")
+        elif name == "pcg":
+            ls = BlockJacobiPCG()
+        elif ls is None:
             ls = cls(problem)
-        else:
-            raise ValueError(f"unknown linear solver {linear_solver!r} (dense, chain, auto)")
     else:
         ls = linear_solver
     if max_iters < 1:

@@ -5,6 +5,7 @@ from .factors import (FactorGroup, anchored_range_bearing_factors, between_facto
                       range_bearing_factors, rendezvous_factors)
 from .linear import DenseCholesky
 from .structured import ChainSchur
+from .iterative import BlockJacobiPCG
 from .motion import body_increment, motion_covariance, motion_edge, predict
 from .observation import cartesian_observation, observation_covariance
 from .problem import Problem, Values, cost, dof, make_problem, residuals, stack_problems

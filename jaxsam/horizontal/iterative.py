@@ -1,0 +1,218 @@
+"""Matrix-free preconditioned conjugate gradients for the normal equations (paper eq. 3).
+
+For problems whose structure defeats :class:`~jaxsam.horizontal.structured.ChainSchur`
+(pose graphs with many loop closures, e.g. Intel or M3500, whose vertex cover of the loop
+closures is a border of thousands of scalars), the step is found without forming ``H`` at
+all: ``H x = A^T (A x)`` is applied factor group by factor group from the stored
+per-factor Jacobian blocks (one gather, two small ``einsum`` s and one scatter-add per
+group), and CG is preconditioned with the inverse of the block diagonal of ``H`` (3 x 3 per
+pose, 2 x 2 per point, damping included). Each CG iteration costs ``O(factors)`` and has no
+sequential dependency along the trajectory, so it is fast on CPU and accelerators alike;
+memory is ``O(factors)``.
+
+The solve is inexact: CG stops at ``|r| <= rtol |b|``. Levenberg-Marquardt only accepts steps
+that lower the cost, so an inexact step never harms convergence, and with the default
+``rtol = 1e-8`` the final iterates match a direct solve to far below the solver's
+tolerance. Covariances (:meth:`covariance_columns`) are CG solves too, accurate to ``rtol``.
+
+Uses :func:`jax.scipy.sparse.linalg.cg` (a ``lax.custom_linear_solve``), so the solve is
+jit-able, ``vmap``-able and differentiable.
+
+Use::
+
+    sol = solve(problem, init, LevenbergMarquardt(linear_solver=BlockJacobiPCG()))
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .factors import POSE
+from .linear import Linearization, variable_columns
+from .structured import _chol3, _lsolve3, _mm3, _mtm3, _usolve3
+
+__all__ = ["BlockJacobiPCG", "PCGSystem"]
+
+
+class PCGSystem(NamedTuple):
+    """Normal equations kept as factors.
+
+    Attributes:
+        jacobians: per group ``(k, d, D)`` whitened Jacobian of the concatenated slots, with
+            the columns of fixed variables zeroed.
+        g: ``(n,)`` gradient ``A^T r`` (fixed entries 0).
+        pose_blocks: ``(N, 3, 3)`` diagonal blocks of ``H`` (fixed poses: identity rows).
+        point_blocks: ``(M, 2, 2)``.
+        diag: ``(n,)`` diagonal of ``H`` (fixed entries 1).
+        pose_sub: ``(N, 3, 3)`` blocks ``H[i, i-1]`` between consecutive pose ids (zero for
+            ``preconditioner="block_jacobi"``).
+    """
+
+    jacobians: tuple
+    g: jax.Array
+    pose_blocks: jax.Array
+    point_blocks: jax.Array
+    diag: jax.Array
+    pose_sub: jax.Array
+
+
+def _columns(problem, group):
+    return jnp.concatenate([variable_columns(problem, s, idx)
+                            for s, idx in zip(group.slots, group.indices)], 1)
+
+
+def _chol_chain(D, L):
+    """Block Cholesky of the block-tridiagonal ``(D, L)``: ``(C, M)`` per block (``lax.scan``)."""
+
+    def fwd(Cp, x):
+        Ds, Ls = x
+        M = _lsolve3(Cp, Ls.T).T
+        C = _chol3(Ds - _mm3(M, M.T))
+        return C, (C, M)
+
+    L = L.at[0].set(0.0)
+    _, (C, M) = jax.lax.scan(fwd, jnp.eye(3, dtype=D.dtype), (D, L))
+    return C, M
+
+
+def _apply_chain(C, M, r):
+    """``T^-1 r`` for the factored block-tridiagonal ``T``; ``r`` ``(S, 3)``."""
+
+    def fwd(wp, x):
+        Cs, Ms, rs = x
+        w = _lsolve3(Cs, (rs - _mm3(Ms, wp[:, None])[:, 0])[:, None])[:, 0]
+        return w, w
+
+    _, W = jax.lax.scan(fwd, jnp.zeros(3, r.dtype), (C, M, r))
+    Mnext = jnp.concatenate([M[1:], jnp.zeros((1, 3, 3), M.dtype)], 0)
+
+    def bwd(xn, x):
+        Cs, Mn, ws = x
+        xs = _usolve3(Cs, (ws - _mtm3(Mn, xn[:, None])[:, 0])[:, None])[:, 0]
+        return xs, xs
+
+    _, X = jax.lax.scan(bwd, jnp.zeros(3, r.dtype), (C, Mnext, W), reverse=True)
+    return X
+
+
+class BlockJacobiPCG(eqx.Module):
+    """Conjugate gradients on ``H + damping * diag(H)``, block-diagonal or chain preconditioned.
+
+    Works for any problem (no structure to build: ``BlockJacobiPCG()``).
+
+    Attributes:
+        rtol: CG stops when the residual norm is below ``rtol`` times the right-hand side's.
+        max_iters: CG iteration cap per solve.
+        preconditioner: ``"chain"`` (default): the block-tridiagonal part of ``H`` along
+            consecutive pose ids (the odometry chain, a subgraph preconditioner that keeps
+            every factor's diagonal blocks, so it is positive definite) factored once per
+            step by a block-Cholesky ``lax.scan``, plus the 2 x 2 point blocks;
+            ``"block_jacobi"``: the 3 x 3 / 2 x 2 diagonal blocks only (no sequential
+            sweep; more CG iterations).
+    """
+
+    rtol: float = eqx.field(static=True, default=1e-8)
+    max_iters: int = eqx.field(static=True, default=10000)
+    preconditioner: str = eqx.field(static=True, default="chain")
+
+    def __check_init__(self):
+        if self.preconditioner not in ("chain", "block_jacobi"):
+            raise ValueError(f"BlockJacobiPCG: preconditioner must be 'chain' or 'block_jacobi', "
+                             f"got {self.preconditioner!r}")
+        if not self.rtol > 0 or self.max_iters < 1:
+            raise ValueError(f"BlockJacobiPCG: need rtol > 0 and max_iters >= 1, got "
+                             f"{self.rtol!r}, {self.max_iters!r}")
+
+    def build(self, problem, lin: Linearization) -> PCGSystem:
+        n, N, M = problem.num_variables, problem.num_poses, problem.num_points
+        free = problem.free_mask()
+        g = jnp.zeros((n,), free.dtype)
+        pb = jnp.zeros((N, 3, 3), free.dtype)
+        lb = jnp.zeros((M, 2, 2), free.dtype)
+        sub = jnp.zeros((N, 3, 3), free.dtype)
+        Js = []
+        for grp, r, J in zip(problem.groups, lin.residuals, lin.jacobians):
+            cols = _columns(problem, grp)
+            Jc = jnp.concatenate(J, 2) * free[cols][:, None, :]
+            Js.append(Jc)
+            g = g.at[cols.reshape(-1)].add(jnp.einsum("kda,kd->ka", Jc, r).reshape(-1))
+            offs, off = [], 0
+            for s, idx in zip(grp.slots, grp.indices):
+                w = 3 if s == POSE else 2
+                offs.append(off)
+                Jb = Jc[:, :, off:off + w]
+                blk = jnp.einsum("kda,kdb->kab", Jb, Jb)
+                if s == POSE:
+                    pb = pb.at[idx].add(blk)
+                else:
+                    lb = lb.at[idx].add(blk)
+                off += w
+            if self.preconditioner == "chain":
+                ps = [(o, idx) for s, o, idx in zip(grp.slots, offs, grp.indices) if s == POSE]
+                for a in range(len(ps)):
+                    for b in range(len(ps)):
+                        (oa, ia), (ob, ib) = ps[a], ps[b]
+                        # H[ia, ib] with ia = ib + 1 lands in sub[ia]
+                        hit = (ia == ib + 1).astype(Jc.dtype)
+                        blk = jnp.einsum("kda,kdb->kab", Jc[:, :, oa:oa + 3], Jc[:, :, ob:ob + 3])
+                        sub = sub.at[ia].add(blk * hit[:, None, None])
+        fp, fl = free[:3 * N].reshape(N, 3), free[3 * N:].reshape(M, 2)
+        pb = pb + jax.vmap(jnp.diag)(1.0 - fp)
+        lb = lb + jax.vmap(jnp.diag)(1.0 - fl)
+        diag = jnp.concatenate([jnp.diagonal(pb, axis1=1, axis2=2).reshape(-1),
+                                jnp.diagonal(lb, axis1=1, axis2=2).reshape(-1)])
+        return PCGSystem(tuple(Js), g * free, pb, lb, diag, sub)
+
+    def _cg(self, problem, system: PCGSystem, B, damping):
+        """``(H + damping * clip(diag H)) X = B`` for ``B`` ``(n, m)``."""
+        N = problem.num_poses
+        free = problem.free_mask()
+        cols = [_columns(problem, grp) for grp in problem.groups]
+        dd = jnp.zeros_like(system.diag) if damping is None else \
+            damping * jnp.clip(system.diag, 1e-9, 1e32)
+        Dp = system.pose_blocks + jax.vmap(jnp.diag)(dd[:3 * N].reshape(N, 3))
+        if self.preconditioner == "chain":
+            Cc, Mc = _chol_chain(Dp, system.pose_sub)
+        else:
+            pinv = jnp.linalg.inv(Dp)
+        linv = jnp.linalg.inv(system.point_blocks + jax.vmap(jnp.diag)(dd[3 * N:].reshape(-1, 2)))
+
+        def matvec(x):
+            y = (1.0 - free) * x + dd * x
+            for J, c in zip(system.jacobians, cols):
+                Jx = jnp.einsum("kda,ka->kd", J, x[c])
+                y = y.at[c.reshape(-1)].add(jnp.einsum("kda,kd->ka", J, Jx).reshape(-1))
+            return y
+
+        def precond(x):
+            if self.preconditioner == "chain":
+                xp = _apply_chain(Cc, Mc, x[:3 * N].reshape(N, 3)).reshape(-1)
+            else:
+                xp = jnp.einsum("nab,nb->na", pinv, x[:3 * N].reshape(N, 3)).reshape(-1)
+            xl = jnp.einsum("nab,nb->na", linv, x[3 * N:].reshape(-1, 2)).reshape(-1)
+            return jnp.concatenate([xp, xl])
+
+        def one(b):
+            x, _ = jax.scipy.sparse.linalg.cg(matvec, b, tol=self.rtol, atol=0.0,
+                                              maxiter=self.max_iters, M=precond)
+            return x
+
+        return jax.vmap(one, in_axes=1, out_axes=1)(B)
+
+    def solve(self, problem, system: PCGSystem, damping):
+        free = problem.free_mask()
+        return -self._cg(problem, system, system.g[:, None], damping)[:, 0] * free
+
+    def solve_rhs(self, problem, system: PCGSystem, rhs):
+        free = problem.free_mask()
+        return self._cg(problem, system, (rhs * free)[:, None], None)[:, 0] * free
+
+    def covariance_columns(self, problem, system: PCGSystem, cols):
+        n, k = problem.num_variables, cols.shape[0]
+        free = problem.free_mask()
+        E = jnp.zeros((n, k), free.dtype).at[cols, jnp.arange(k)].set(1.0)
+        return self._cg(problem, system, E * free[:, None], None) * free[:, None] * free[cols][None, :]

@@ -1,4 +1,9 @@
-"""Tuning: implicit gradients of the SAM solve, the losses, tune and the CLI (issue 7)."""
+"""Tuning: implicit gradients of the SAM solve, the losses, tune and the CLI (issue 7).
+
+The default (fast) set shares one tiny two-vehicle problem (12 poses each, 8 landmarks,
+3 rendezvous) and its compiled functions through module-scoped fixtures; the full-size
+checks are marked slow.
+"""
 
 import json
 import os
@@ -10,27 +15,19 @@ import pytest
 
 from jaxsam.horizontal import factors as F
 from jaxsam.horizontal.csam import NoiseParams, joint_problem
-from jaxsam.horizontal.problem import Values, make_problem
+from jaxsam.horizontal.problem import Values, cost, make_problem
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
-from jaxsam.tuning import (csam_laplace_loss, csam_supervised_loss, implicit_solve, laplace_nll,
-                           linear_logdet, log_noise, noise_from_log, trajectory_error, tune,
-                           unrolled_gauss_newton, vertical_params)
+from jaxsam.tuning import (batch_loss, csam_laplace_loss, exact_hessian, flatten_values,
+                           implicit_solve, laplace_nll, linear_logdet, log_noise, noise_from_log,
+                           trajectory_error, tune, unflatten_values, unrolled_gauss_newton,
+                           vertical_params)
 
-SC = Scenario(num_steps=20, num_landmarks=8, slip_vehicle=-1)
+TINY = Scenario(num_steps=12, num_landmarks=8, slip_vehicle=-1)
 FD_STEP = 1e-5
 
 
-@pytest.fixture(scope="module")
-def setup():
-    layout = make_layout(SC)
-    data = jax.vmap(lambda k: simulate(k, SC, layout))(jax.random.split(jax.random.PRNGKey(3), 2))
-    run0 = jax.tree.map(lambda x: x[0], data)
-    # start off the truth (x2 / x0.5) so the gradients are not near zero
-    p = log_noise(NoiseParams(*(s * f for s, f in zip(NoiseParams.from_scenario(SC), (2, .5, 2, .5, 2)))))
-    return layout, data, run0, p
-
-
 def _fd(f, p, h=FD_STEP):
+    """Central differences of scalar ``f`` at the pytree ``p``, one per leaf."""
     leaves, tree = jax.tree.flatten(p)
     out = []
     for i in range(len(leaves)):
@@ -44,72 +41,119 @@ def _flat(g):
     return np.array([float(x) for x in jax.tree.leaves(g)])
 
 
+def _off(sc, factors=(2, .5, 2, .5, 2)):
+    return log_noise(NoiseParams(*(s * f for s, f in zip(NoiseParams.from_scenario(sc), factors))))
+
+
 @pytest.fixture(scope="module")
-def supervised(setup):
-    layout, data, run0, p = setup
-    loss = csam_supervised_loss(SC, layout)
-    return jax.jit(loss), jax.jit(jax.grad(loss))
+def tiny():
+    layout = make_layout(TINY)
+    assert layout.rdv_time.size > 0
+    data = jax.jit(jax.vmap(lambda k: simulate(k, TINY, layout)))(jax.random.split(jax.random.PRNGKey(3), 2))
+    run0 = jax.tree.map(lambda x: x[0], data)
+    return layout, data, run0, _off(TINY)
 
 
-@pytest.mark.slow
-def test_supervised_gradient_matches_fd_and_unrolled(setup, supervised):
-    layout, data, run0, p = setup
-    f, g = supervised
-    G = _flat(g(p, run0))
-    fd = _fd(lambda q: f(q, run0), p)
-    np.testing.assert_allclose(G, fd, rtol=1e-5, atol=1e-12)
+def _supervised_from(sc, layout, **kw):
+    """Loss (a) of the solve started at ``v0``; the optimum is returned as aux."""
+
+    def loss(q, d, v0):
+        cp = joint_problem(sc, layout, d, noise_from_log(q))
+        sol = implicit_solve(cp.problem, v0, **kw)
+        return trajectory_error(cp, sol.values, d.truth_world), sol
+
+    return loss
+
+
+@pytest.fixture(scope="module")
+def sup(tiny):
+    """Compiled ``value_and_grad`` of loss (a) (with the solution as aux) and the initial values."""
+    layout = tiny[0]
+    vg = jax.jit(jax.value_and_grad(_supervised_from(TINY, layout), has_aux=True))
+    init = jax.jit(lambda d: joint_problem(TINY, layout, d).init)
+    return vg, init
+
+
+@pytest.fixture(scope="module")
+def laplace(tiny):
+    return jax.jit(jax.value_and_grad(csam_laplace_loss(TINY, tiny[0])))
+
+
+def test_exact_hessian_matches_autodiff(tiny):
+    layout, _, run0, p = tiny
+    cp = joint_problem(TINY, layout, run0, noise_from_log(p))
+    x = flatten_values(cp.init)
+    H, g = jax.jit(exact_hessian)(cp.problem, cp.init)
+    f = lambda y: 0.5 * cost(cp.problem, unflatten_values(cp.problem, y))  # noqa: E731
+    H_ref = jax.jit(jax.hessian(f))(x)
+    np.testing.assert_allclose(np.asarray(H), np.asarray(H_ref), rtol=0, atol=1e-10 * float(jnp.max(jnp.abs(H_ref))))
+    np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(f)(x)), rtol=1e-10, atol=1e-8)
+
+
+def test_supervised_gradient_matches_fd_and_converges(tiny, sup):
+    layout, data, run0, p = tiny
+    vg, init = sup
+    v0 = init(run0)
+    (val, sol), G = vg(p, run0, v0)
+    assert int(sol.status) == 0
+    fd = _fd(lambda q: vg(q, run0, v0)[0][0], p)
+    np.testing.assert_allclose(_flat(G), fd, rtol=1e-5, atol=1e-12)
+
+
+def test_laplace_gradient_matches_fd(tiny, laplace):
+    layout, data, run0, p = tiny
+    _, G = laplace(p, run0)
+    fd = _fd(lambda q: laplace(q, run0)[0], p)
+    np.testing.assert_allclose(_flat(G), fd, rtol=1e-5, atol=1e-10)
+
+
+def test_gradient_at_3x_off_sigmas_matches_fd(tiny, laplace):
+    # the CLI's start: 100 tight LM iterations there end |grad f| ~ 1e-3 away from the
+    # optimum, which gave 1.4e-3 against FD before the exact-Newton stage
+    layout, data, run0, _ = tiny
+    p3 = _off(TINY, (3, 1 / 3, 3, 1 / 3, 3))
+    _, G = laplace(p3, run0)
+    fd = _fd(lambda q: laplace(q, run0)[0], p3)
+    np.testing.assert_allclose(_flat(G), fd, rtol=1e-5, atol=1e-10)
+
+
+def test_implicit_gradient_equals_unrolled(tiny, sup):
+    layout, data, run0, _ = tiny
+    vg, init = sup
+    pt = log_noise(NoiseParams.from_scenario(TINY))
 
     def unrolled(q):
-        cp = joint_problem(SC, layout, run0, noise_from_log(q))
+        cp = joint_problem(TINY, layout, run0, noise_from_log(q))
         return trajectory_error(cp, unrolled_gauss_newton(cp.problem, cp.init, 30), run0.truth_world)
 
-    # at the true sigmas Gauss-Newton converges fast (rate ~0.06), so 30 unrolled steps
-    # reach the fixed point (at sigmas 2x off it needs hundreds)
-    pt = log_noise(NoiseParams.from_scenario(SC))
+    # at the true sigmas Gauss-Newton converges fast (rate ~0.06): 30 steps reach the fixed point
     GU = _flat(jax.jit(jax.grad(unrolled))(pt))
-    np.testing.assert_allclose(_flat(g(pt, run0)), GU, rtol=1e-6, atol=1e-14)
+    np.testing.assert_allclose(_flat(vg(pt, run0, init(run0))[1]), GU, rtol=1e-6, atol=1e-14)
 
 
-@pytest.mark.slow
-def test_laplace_gradient_matches_fd(setup):
-    layout, data, run0, p = setup
-    loss = csam_laplace_loss(SC, layout)
-    f = jax.jit(loss)
-    G = _flat(jax.jit(jax.grad(loss))(p, run0))
-    fd = _fd(lambda q: f(q, run0), p)
-    np.testing.assert_allclose(G, fd, rtol=1e-5, atol=1e-10)
-
-
-@pytest.mark.slow
-def test_vmap_of_gradient_equals_loop(setup, supervised):
-    layout, data, run0, p = setup
-    _, g = supervised
-    batched = jax.jit(jax.vmap(jax.grad(csam_supervised_loss(SC, layout)), in_axes=(None, 0)))(p, data)
-    for b in range(2):
-        one = g(p, jax.tree.map(lambda x: x[b], data))
-        np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[b], batched)), _flat(one),
-                                   rtol=1e-9, atol=1e-15)
-
-
-@pytest.mark.slow
-def test_no_nan_at_zero_turn_rate_and_at_the_optimum(setup):
-    layout, data, run0, p = setup
+def test_no_nan_at_zero_turn_rate_and_at_the_optimum(tiny, sup, laplace):
+    layout, data, run0, p = tiny
+    vg, init = sup
     straight = run0._replace(controls=run0.controls.at[..., 2].set(0.0))  # omega = 0 exactly
+    (_, sol), g_straight = vg(p, straight, init(straight))
+    assert int(sol.status) == 0 and np.all(np.isfinite(_flat(g_straight)))
+    assert np.all(np.isfinite(_flat(laplace(p, straight)[1])))
+    (_, sol), g_init = vg(p, run0, init(run0))
+    # start the solve at the converged optimum: same gradient, no NaN
+    (_, sol2), g_opt = vg(p, run0, sol.values)
+    assert int(sol2.status) == 0 and np.all(np.isfinite(_flat(g_opt)))
+    np.testing.assert_allclose(_flat(g_opt), _flat(g_init), rtol=1e-7)
 
-    def loss(q, d, from_optimum):
-        cp = joint_problem(SC, layout, d, noise_from_log(q))
-        v0 = cp.init
-        if from_optimum:  # start the solve at a converged optimum
-            v0 = jax.lax.stop_gradient(implicit_solve(cp.problem, cp.init).values)
-        sol = implicit_solve(cp.problem, v0)
-        return jnp.sum(sol.values.poses[:, :2] ** 2) + sol.cost
 
-    g = jax.jit(jax.grad(loss), static_argnums=2)
-    g_straight = _flat(g(p, straight, False))
-    assert np.all(np.isfinite(g_straight))
-    g_init, g_opt = _flat(g(p, run0, False)), _flat(g(p, run0, True))
-    assert np.all(np.isfinite(g_opt))
-    np.testing.assert_allclose(g_opt, g_init, rtol=1e-7)
+def test_vmap_of_gradient_equals_loop(tiny, sup):
+    layout, data, run0, p = tiny
+    vg, init = sup
+    v0 = jax.vmap(init)(data)
+    loss = _supervised_from(TINY, layout)
+    batched = jax.jit(jax.vmap(jax.grad(lambda q, d, v: loss(q, d, v)[0]), in_axes=(None, 0, 0)))(p, data, v0)
+    for b in range(2):
+        one = vg(p, jax.tree.map(lambda x: x[b], data), jax.tree.map(lambda x: x[b], v0))[1]
+        np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[b], batched)), _flat(one), rtol=1e-9, atol=1e-15)
 
 
 def _points_only_problem(sigmas, z):
@@ -134,11 +178,10 @@ def test_laplace_nll_is_exact_for_a_linear_gaussian_problem():
     assert nll == pytest.approx(-np.log(val), rel=1e-7)
 
 
-@pytest.mark.slow
-def test_linear_logdet_of_dense_system_matches_numpy(setup):
-    layout, data, run0, p = setup
+def test_linear_logdet_of_dense_system_matches_numpy(tiny):
+    layout, data, run0, p = tiny
     from jaxsam.horizontal.linear import DenseCholesky, linearize
-    cp = joint_problem(SC, layout, run0)
+    cp = joint_problem(TINY, layout, run0)
     ls = DenseCholesky()
     system = ls.build(cp.problem, linearize(cp.problem, cp.init))
     free = np.asarray(cp.problem.free_mask()) > 0
@@ -148,26 +191,32 @@ def test_linear_logdet_of_dense_system_matches_numpy(setup):
         linear_logdet(cp.problem, (system.H,), object())
 
 
-@pytest.mark.slow
-def test_tune_takes_descent_steps_and_validates(setup):
+def test_tune_takes_descent_steps_and_validates(tiny):
     # a one-parameter quadratic through tune's BFGS: converges to the minimum
     data = {"a": jnp.array([1.0, 2.0, 3.0])}
     res = tune(lambda q, d: (q["x"] - d["a"]) ** 2, {"x": jnp.asarray(0.0)}, data, max_steps=30,
                verbose=False)
     assert float(res.params["x"]) == pytest.approx(2.0, abs=1e-6)
     assert res.losses[-1] < res.losses[0] and len(res.history) == res.num_steps + 1
+    q = {"x": jnp.asarray(0.5)}
+    f = lambda q, d: (q["x"] - d["a"]) ** 3  # noqa: E731
+    assert float(batch_loss(f, q, data, 1)) == pytest.approx(float(batch_loss(f, q, data, None)), rel=1e-14)
+    assert float(batch_loss(f, q, data, 2)) == pytest.approx(np.mean((0.5 - np.array([1., 2., 3.])) ** 3))
+    with pytest.raises(ValueError, match="batch_size"):
+        batch_loss(f, q, data, 0)
     with pytest.raises(ValueError, match="non-finite"):
         tune(lambda q, d: q, jnp.asarray(np.nan), data, verbose=False)
     with pytest.raises(ValueError, match="batch axis"):
         tune(lambda q, d: q, jnp.asarray(0.0), {"a": jnp.zeros(3), "b": jnp.zeros(2)}, verbose=False)
     with pytest.raises(ValueError, match="unknown noise parameter"):
         vertical_params({"ranges": 0.0})
-    cp = joint_problem(SC, *setup[:1], setup[2])
+    cp = joint_problem(TINY, tiny[0], tiny[2])
     with pytest.raises(ValueError, match="GaussNewton or LevenbergMarquardt"):
         implicit_solve(cp.problem, cp.init, solver="lm")
+    with pytest.raises(ValueError, match="hessian"):
+        implicit_solve(cp.problem, cp.init, hessian="exact")
 
 
-@pytest.mark.slow
 def test_ekf_innovation_nll_gradient_matches_fd():
     from jaxsam import vertical as V
     from jaxsam.simulation import terrain as tr
@@ -181,14 +230,36 @@ def test_ekf_innovation_nll_gradient_matches_fd():
     prior = V.default_prior(vehicle)
     loss = vertical_nll_loss(vehicle, prior, V.config_for(inputs, vehicle, prior))
     p = {k: jnp.log(jnp.asarray(2.0 * getattr(SensorNoise(), k))) for k in ("range", "imu", "gyro", "body")}
-    G = _flat(jax.jit(jax.grad(loss))(p, inputs))
-    f = jax.jit(loss)
-    fd = _fd(lambda q: f(q, inputs), p)
+    vg = jax.jit(jax.value_and_grad(loss))
+    G = _flat(vg(p, inputs)[1])
+    fd = _fd(lambda q: vg(q, inputs)[0], p)
     assert np.all(np.isfinite(G))
-    # The vertical filter stops the gradient through the ground elements' travel ("moved",
-    # jaxsam/vertical/_filter.py), a real dependence on the parameters: its jax.grad differs
-    # from its own finite differences by up to ~1e-3 relative.
-    np.testing.assert_allclose(G, fd, rtol=2e-3, atol=1e-9)
+    np.testing.assert_allclose(G, fd, rtol=1e-5, atol=1e-9)
+
+
+# --- slow: full-size problem, the PCG backward, the CLI ----------------------------------
+
+@pytest.mark.slow
+def test_full_size_gradients_match_fd_dense_and_pcg():
+    from jaxsam.horizontal.structured import ChainSchur
+    from jaxsam.horizontal.solver import LevenbergMarquardt
+
+    sc = Scenario(slip_vehicle=-1)
+    layout = make_layout(sc)
+    run0 = simulate(jax.random.PRNGKey(5), sc, layout)
+    p = _off(sc, (3, 1 / 3, 3, 1 / 3, 3))
+    vg = jax.jit(jax.value_and_grad(csam_laplace_loss(sc, layout)))
+    G = _flat(vg(p, run0)[1])
+    np.testing.assert_allclose(G, _fd(lambda q: vg(q, run0)[0], p), rtol=1e-5, atol=1e-10)
+    # the matrix-free PCG backward with the structured solver's Gauss-Newton preconditioner
+    ls = ChainSchur(joint_problem(sc, layout, run0).problem)
+    loss = _supervised_from(sc, layout, solver=LevenbergMarquardt(max_iters=10, linear_solver=ls),
+                            polish_steps=4)
+    loss_d = _supervised_from(sc, layout)
+    v0 = joint_problem(sc, layout, run0).init
+    g_pcg = jax.jit(jax.grad(lambda q: loss(q, run0, v0)[0]))(p)
+    g_dense = jax.jit(jax.grad(lambda q: loss_d(q, run0, v0)[0]))(p)
+    np.testing.assert_allclose(_flat(g_pcg), _flat(g_dense), rtol=1e-6)
 
 
 @pytest.mark.slow
@@ -200,10 +271,8 @@ def test_cli_tune_tiny(tmp_path):
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     for key in ("true", "initial", "fitted", "max_relative_error", "grad_vs_fd_max_rel_error",
-                "grad_time_over_solve_time"):
+                "grad_time_over_solve_time", "expected_standard_error"):
         assert key in m
-    assert m["initial"]["sigma_v"] == pytest.approx(3 * SC.sigma_v)
-    # FD accuracy is asserted by the dedicated tests above; on this tiny problem at 3x-off
-    # sigmas the CLI's check measured 1.4e-3 (not yet understood, see the issue report)
-    assert np.isfinite(m["grad_vs_fd_max_rel_error"])
+    assert m["initial"]["sigma_v"] == pytest.approx(3 * Scenario().sigma_v)
+    assert m["grad_vs_fd_max_rel_error"] < 1e-5
     assert os.path.getsize(out / "params.png") > 1000

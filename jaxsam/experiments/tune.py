@@ -5,7 +5,11 @@
    correctly specified); every sigma starts 3x off (x3 / x1/3 alternately); BFGS.
 2. Gradient checks on one run at the initial sigmas: the implicit gradient against central
    finite differences (losses a and b) and against differentiation through unrolled
-   Gauss-Newton iterations; timing of one gradient against one forward solve.
+   Gauss-Newton iterations; timing (after compile) of one value-and-gradient of loss (b)
+   against one plain default solve (``LevenbergMarquardt()``, as ``jaxsam.horizontal.solve``)
+   of the same problem, at the initial and at the true sigmas
+   (``grad_time_over_solve_time`` is the larger ratio). The expected standard error of each
+   fitted ``log sigma`` (inverse observed information of the batch NLL) is reported.
 3. Loss (c), the vertical EKF's innovation NLL (:mod:`jaxsam.vertical`) on simulated
    drives over the corridor: the filter's sigmas that have a simulated truth (``range``,
    ``imu``, ``gyro``, ``body``) start 3x off; the rest stay at their defaults.
@@ -28,11 +32,11 @@ SIGMA_NAMES = ("sigma_v", "sigma_vlat", "sigma_omega", "sigma_r", "sigma_beta")
 
 def add_arguments(parser):
     parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--runs", type=int, default=8, help="simulated C-SAM runs in the batch")
+    parser.add_argument("--runs", type=int, default=16, help="simulated C-SAM runs in the batch")
     parser.add_argument("--num-steps", type=int, default=100, help="poses per vehicle")
     parser.add_argument("--num-landmarks", type=int, default=24)
     parser.add_argument("--max-steps", type=int, default=60, help="optimiser steps at most")
-    parser.add_argument("--ekf-runs", type=int, default=4, help="vertical EKF drives in the batch")
+    parser.add_argument("--ekf-runs", type=int, default=8, help="vertical EKF drives in the batch")
     parser.add_argument("--ekf-duration", type=float, default=30.0, help="s per EKF drive")
     parser.add_argument("--skip-ekf", action="store_true", help="skip loss (c)")
     parser.add_argument("--unrolled-iters", type=int, default=30,
@@ -78,14 +82,33 @@ def _fd_check(f, g, p, h):
 
 
 def _time(fn, reps):
+    """``(wall, cpu)`` seconds of one call after compile: the minimum over ``reps`` calls of
+    wall time and of process CPU time (all threads; less sensitive to a loaded machine)."""
     import jax
     jax.block_until_ready(fn())
-    ts = []
+    ts, cs = [], []
     for _ in range(reps):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t)
-    return float(np.min(ts))
+        cs.append(time.process_time() - c)
+    return float(np.min(ts)), float(np.min(cs))
+
+
+def _standard_errors(grad_fn, p, h, total_residuals):
+    """Expected standard errors of ``log sigma`` (~ relative errors of sigma) at ``p``: the
+    inverse observed information of the total NLL ``total_residuals * mean loss``, its
+    Hessian by central differences of the gradient (step ``h``)."""
+    import jax
+    leaves, tree = jax.tree.flatten(p)
+    k = len(leaves)
+    Hm = np.zeros((k, k))
+    for i in range(k):
+        up = jax.tree.unflatten(tree, [x + (h if j == i else 0.0) for j, x in enumerate(leaves)])
+        dn = jax.tree.unflatten(tree, [x - (h if j == i else 0.0) for j, x in enumerate(leaves)])
+        Hm[:, i] = (_flat(grad_fn(up)) - _flat(grad_fn(dn))) / (2 * h)
+    Hm = 0.5 * (Hm + Hm.T) * total_residuals
+    return np.sqrt(np.diag(np.linalg.inv(Hm)))
 
 
 def run_sam(args, log):
@@ -93,10 +116,12 @@ def run_sam(args, log):
     import jax.numpy as jnp
 
     from ..horizontal.csam import NoiseParams, joint_problem
-    from ..horizontal.solver import solve
+    from ..horizontal.solver import LevenbergMarquardt, _solve
     from ..simulation.two_vehicles import Scenario, make_layout, simulate
-    from ..tuning import (csam_laplace_loss, csam_supervised_loss, implicit_solve, log_noise,
-                          noise_from_log, trajectory_error, tune, unrolled_gauss_newton)
+    from ..tuning import (batch_loss, csam_laplace_loss, csam_supervised_loss, default_solver,
+                          implicit_solve, log_noise, noise_from_log, trajectory_error, tune,
+                          unrolled_gauss_newton)
+    from ..tuning.implicit import _newton
 
     sc = Scenario(num_steps=args.num_steps, num_landmarks=args.num_landmarks, slip_vehicle=-1,
                   seed=args.seed)
@@ -109,6 +134,7 @@ def run_sam(args, log):
     loss_b = csam_laplace_loss(sc, layout)
     loss_a = csam_supervised_loss(sc, layout)
     run0 = jax.tree.map(lambda x: x[0], data)
+    cp0 = joint_problem(sc, layout, run0, init)
 
     # --- gradient checks (one run, initial sigmas)
     checks = {}
@@ -135,15 +161,37 @@ def run_sam(args, log):
     unrolled_err = float(np.max(np.abs(gi - gu) / np.maximum(np.abs(gu), 1e-300)))
     log(f"tune: implicit vs unrolled ({args.unrolled_iters} GN iterations) gradient: max rel error {unrolled_err:.2e}")
 
-    # --- timing: one gradient vs one forward solve (after compile)
+    # --- timing: one gradient vs one plain default solve of the same problem (after compile)
+    # Every function builds the problem from log sigma inside jit, as the loss does.
+    def prob(p):
+        return joint_problem(sc, layout, run0, noise_from_log(p))
+
+    plain = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, LevenbergMarquardt()))
+    first = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, default_solver()))
+    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 30, 1e-12))
     f_loss = jax.jit(lambda p: loss_b(p, run0))
     vg_loss = jax.jit(jax.value_and_grad(lambda p: loss_b(p, run0)))
-    cp0 = joint_problem(sc, layout, run0, init)
-    t_solve_bare = _time(lambda: solve(cp0.problem, cp0.init).values, args.timing_reps)
-    t_loss = _time(lambda: f_loss(p0), args.timing_reps)
-    t_grad = _time(lambda: vg_loss(p0), args.timing_reps)
-    log(f"tune: forward loss (solve + Laplace terms) {t_loss * 1e3:.1f} ms, value+gradient "
-        f"{t_grad * 1e3:.1f} ms (ratio {t_grad / t_loss:.2f}); bare LM solve {t_solve_bare * 1e3:.1f} ms")
+    timing = {}
+    for where, p in (("initial", p0), ("true", log_noise(true))):
+        s_plain = plain(p)
+        s_first = first(p)
+        _, n_newton, _ = newton(p, s_first.values)
+        t = {"plain_solve_iterations": int(s_plain.iterations), "plain_solve_status": int(s_plain.status),
+             "first_stage_iterations": int(s_first.iterations), "newton_steps": int(n_newton)}
+        for key, fn in (("plain_solve", lambda: plain(p).values), ("first_stage", lambda: first(p).values),
+                        ("newton_stage", lambda: newton(p, s_first.values)[0]),
+                        ("loss_forward", lambda: f_loss(p)), ("value_and_grad", lambda: vg_loss(p))):
+            t[key + "_s"], t[key + "_cpu_s"] = _time(fn, args.timing_reps)
+        t["grad_over_plain_solve"] = t["value_and_grad_s"] / t["plain_solve_s"]
+        t["grad_over_plain_solve_cpu"] = t["value_and_grad_cpu_s"] / t["plain_solve_cpu_s"]
+        t["grad_over_loss_forward"] = t["value_and_grad_s"] / t["loss_forward_s"]
+        timing[where] = t
+        log(f"tune: timing at the {where} sigmas (load {os.getloadavg()[0]:.1f}): plain default solve "
+            f"{t['plain_solve_s'] * 1e3:.0f} ms ({t['plain_solve_iterations']} LM iterations), first stage "
+            f"{t['first_stage_s'] * 1e3:.0f} ms + Newton {t['newton_stage_s'] * 1e3:.0f} ms ({t['newton_steps']} steps), "
+            f"loss (b) forward {t['loss_forward_s'] * 1e3:.0f} ms, value+gradient {t['value_and_grad_s'] * 1e3:.0f} ms: "
+            f"gradient / plain solve {t['grad_over_plain_solve']:.2f} wall, {t['grad_over_plain_solve_cpu']:.2f} CPU")
+    ratio = max(t["grad_over_plain_solve"] for t in timing.values())
 
     # --- the fit
     log(f"tune: fitting loss (b) on {args.runs} runs of {args.num_steps} steps, start {SAM_FACTORS} x true")
@@ -153,6 +201,12 @@ def run_sam(args, log):
     hist = np.exp(np.stack([_flat(h) for h in res.history])) / _flat(true)[None]
     log(f"tune: fitted / true = {np.array2string(_flat(fitted) / _flat(true), precision=4)}; "
         f"max relative error {rel.max():.3f}")
+    # statistical error of the estimate: inverse observed information at the fit
+    m_run = int(sum(int(np.sum(np.asarray(g.weight) > 0)) * g.dim for g in cp0.problem.groups))
+    g_batch = jax.jit(jax.grad(lambda p: batch_loss(loss_b, p, data, "auto")))
+    se = _standard_errors(g_batch, res.params, 1e-3, args.runs * m_run)
+    log(f"tune: expected standard error of log sigma (~ relative error) at the fit: "
+        f"{np.array2string(se, precision=4)}; |fitted/true - 1| / SE = {np.array2string(rel / se, precision=2)}")
     return {
         "true": dict(zip(SIGMA_NAMES, _flat(true).tolist())),
         "initial": dict(zip(SIGMA_NAMES, _flat(init).tolist())),
@@ -161,10 +215,12 @@ def run_sam(args, log):
         "max_relative_error": float(rel.max()),
         "loss_history": res.losses.tolist(),
         "num_steps": res.num_steps, "converged": bool(res.converged), "seconds": res.seconds,
+        "expected_standard_error": dict(zip(SIGMA_NAMES, se.tolist())),
+        "max_error_over_standard_error": float(np.max(rel / se)),
         "grad_checks": checks, "grad_vs_unrolled_max_rel_error": unrolled_err,
-        "time_forward_s": t_loss, "time_value_and_grad_s": t_grad, "time_bare_solve_s": t_solve_bare,
-        "grad_time_over_solve_time": t_grad / t_loss,
+        "timing": timing, "grad_time_over_solve_time": ratio,
         "num_runs": args.runs, "num_poses_per_vehicle": args.num_steps,
+        "residuals_per_run": m_run,
     }, hist
 
 
@@ -205,9 +261,17 @@ def run_ekf(args, log):
     names = sorted(VERTICAL_TRUE_FIELDS)  # pytree (dict) leaf order
     hist = np.exp(np.stack([_flat(h) for h in res.history])) / np.array([true[k] for k in names])[None]
     log(f"tune: EKF fitted / true = " + ", ".join(f"{k} {fitted[k] / true[k]:.3f}" for k in names))
+    from ..tuning import batch_loss
+    n_steps = int(inputs.dx.shape[1])
+    g_batch = jax.jit(jax.grad(lambda p: batch_loss(loss, p, inputs, "auto")))
+    se_arr = _standard_errors(g_batch, res.params, 1e-3, args.ekf_runs * n_steps)
+    se = dict(zip(names, se_arr.tolist()))
+    log("tune: EKF expected standard error of log sigma at the fit: "
+        + ", ".join(f"{k} {se[k]:.4f}" for k in names))
     return {
         "true": true, "initial": init, "fitted": fitted, "relative_error": rel,
         "max_relative_error": float(max(rel.values())), "loss_history": res.losses.tolist(),
+        "expected_standard_error": se,
         "num_steps": res.num_steps, "converged": bool(res.converged), "seconds": res.seconds,
         "grad_check": {"grad": gl.tolist(), "fd": fd.tolist(), "max_rel_error": err,
                        "order": names},
@@ -232,6 +296,7 @@ def run(args) -> int:
     metrics = {
         "true": sam["true"], "initial": sam["initial"], "fitted": sam["fitted"],
         "max_relative_error": sam["max_relative_error"],
+        "expected_standard_error": sam["expected_standard_error"],
         "grad_vs_fd_max_rel_error": max(c["max_rel_error"] for c in sam["grad_checks"].values()),
         "grad_vs_unrolled_max_rel_error": sam["grad_vs_unrolled_max_rel_error"],
         "grad_time_over_solve_time": sam["grad_time_over_solve_time"],

@@ -13,11 +13,22 @@ and the implicit function theorem gives ``d theta* / dp = -H^-1 d g / dp`` with 
 ``J^T J`` drops the residual-curvature terms; at a non-zero-residual optimum the two differ
 (by about 1e-3 relative on the two-vehicle problems), which is far above the 1e-5 agreement
 with finite differences we want. So the backward pass solves ``H lambda = theta_bar`` with
-preconditioned conjugate gradients: ``H v`` matrix-free as a ``jvp`` of ``grad f``, the
-preconditioner the Gauss-Newton solve ``(J^T J)^-1`` of the user's linear solver
-(``linear_solver.solve_rhs``, so dense and structured solvers both work). Since ``J^T J`` is
-close to ``H``, PCG converges in a few iterations. The cotangent of ``p`` is then
-``-(d g / dp)^T lambda`` (one ``vjp`` of ``grad f``).
+the exact Hessian, in one of two ways:
+
+- dense (the default with :class:`DenseCholesky`): ``H`` assembled from each factor's small
+  Hessian (:func:`exact_hessian`), one Cholesky, one solve;
+- PCG (structured linear solvers): ``H v`` matrix-free as a ``jvp`` of ``grad f``,
+  preconditioned with the Gauss-Newton solve ``(J^T J)^-1`` of the user's linear solver
+  (``linear_solver.solve_rhs``); since ``J^T J`` is close to ``H``, a few iterations.
+
+The cotangent of ``p`` is then ``-(d g / dp)^T lambda`` (one ``vjp`` of ``grad f``).
+
+The formula needs ``grad f = 0``. Gauss-Newton / LM converge only linearly at a
+non-zero-residual optimum, and slowly with sigmas far from the truth, so the forward pass
+ends with Newton steps on the exact Hessian (quadratic convergence). Without them the
+gradient of a not-quite-converged solve differs from finite differences of the loss
+(measured 1.4e-3 relative with sigmas 3x off after 100 tight LM iterations and 2 polish
+steps; 1e-7 with the Newton stage run to convergence).
 
 Fixed variables (gauge, anchors) are held at their initial values: the solution's fixed part
 is the initial value itself, and its free part moves with them through ``H_{free,fixed}``;
@@ -38,12 +49,13 @@ import jax
 import jax.numpy as jnp
 
 from ..geometry import wrap_angle
-from ..horizontal.linear import DenseCholesky, linearize
+from ..horizontal.factors import KINDS, POSE
+from ..horizontal.linear import DenseCholesky, linearize, variable_columns
 from ..horizontal.problem import Problem, Values, check_values, cost
-from ..horizontal.solver import GaussNewton, LevenbergMarquardt, _solve
+from ..horizontal.solver import CONVERGED, FAILED, MAX_ITERS, GaussNewton, LevenbergMarquardt, _solve
 
-__all__ = ["ImplicitSolution", "implicit_solve", "unrolled_gauss_newton", "flatten_values",
-           "unflatten_values", "hessian_vector_product", "pcg"]
+__all__ = ["ImplicitSolution", "implicit_solve", "first_stage_solver", "unrolled_gauss_newton", "flatten_values",
+           "unflatten_values", "hessian_vector_product", "exact_hessian", "pcg"]
 
 
 class ImplicitSolution(NamedTuple):
@@ -146,40 +158,152 @@ def _newton_steps(problem, values, ls, num_steps, rtol=1e-13, max_cg=50):
     return jax.lax.scan(step, values, None, length=int(num_steps))[0]
 
 
-def _forward(problem, values0, solver, polish):
+# --- the exact Hessian, assembled densely from per-factor Hessians -----------------------
+
+def _slot_dim(slot):
+    return 3 if slot == POSE else 2
+
+
+def _factor_objective(g):
+    """``phi(x_slots (D,), z, W, w) = 0.5 ||r||^2`` of one factor of group ``g`` (as ``cost``)."""
+    fn = KINDS[g.kind][0]
+    sizes = [_slot_dim(s) for s in g.slots]
+    offs = [sum(sizes[:i]) for i in range(len(sizes))]
+    robust = g.robust
+
+    def phi(x, z, W, w):
+        e = fn(*(x[o:o + s] for o, s in zip(offs, sizes)), z)
+        r = W @ e
+        if robust is not None:
+            r = robust.scale(jnp.sum(r * r)) * r
+        r = w * r
+        return 0.5 * jnp.sum(r * r)
+
+    return phi
+
+
+def exact_hessian(problem: Problem, values: Values):
+    """Exact Hessian and gradient of ``0.5 chi2`` over all variables: ``(H (n, n), g (n,))``.
+
+    ``H = J^T J + sum_i r_i nabla^2 r_i``, assembled from each factor's small dense Hessian
+    (``jax.hessian`` of its ``0.5 ||r_i||^2`` in its own slot variables, vmapped over the
+    group) with the same scatter-add as :class:`~jaxsam.horizontal.linear.DenseCholesky`.
+    Fixed variables are *not* masked here (see :func:`_masked`).
+    """
+    n = problem.num_variables
+    H = jnp.zeros((n, n))
+    grad = jnp.zeros((n,))
+    for g in problem.groups:
+        args = [(values.poses if s == POSE else values.points)[idx] for s, idx in zip(g.slots, g.indices)]
+        x = jnp.concatenate(args, -1)  # (k, D)
+        cols = jnp.concatenate([variable_columns(problem, s, idx) for s, idx in zip(g.slots, g.indices)], -1)
+        phi = _factor_objective(g)
+        gb = jax.vmap(jax.grad(phi))(x, g.measurement, g.sqrt_info, g.weight)
+        Hb = jax.vmap(jax.hessian(phi))(x, g.measurement, g.sqrt_info, g.weight)
+        grad = grad.at[cols].add(gb)
+        H = H.at[cols[:, :, None], cols[:, None, :]].add(Hb)
+    return H, grad
+
+
+def _masked(problem, H, grad):
+    """Free block of ``H`` with identity rows/columns for the fixed variables; ``grad`` masked."""
+    free = problem.free_mask()
+    return H * free[:, None] * free[None, :] + jnp.diag(1.0 - free), grad * free
+
+
+def _newton(problem, values, max_steps, step_tol):
+    """Damped Newton on the exact Hessian (dense Cholesky of ``H + mu diag(H)``).
+
+    ``mu`` starts at 0 (pure Newton: quadratic convergence, where Gauss-Newton is only
+    linear at a non-zero-residual optimum); a step that raises the cost, or a failed
+    Cholesky (``H`` not positive definite away from the optimum), is rejected and ``mu``
+    raised. Stops when an accepted step is below ``step_tol`` in every variable (m, rad).
+    Returns ``(values, steps, converged)``.
+    """
+    free = problem.free_mask()
+    f0 = cost(problem, values)
+
+    def cond(c):
+        return (c[3] < max_steps) & ~c[4]
+
+    def body(c):
+        v, f, mu, k, _ = c
+        H, g = _masked(problem, *exact_hessian(problem, v))
+        A = H + mu * jnp.diag(jnp.clip(jnp.diag(H), 1e-9, 1e32))
+        delta = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A, lower=True), g) * free
+        vn = _retract(problem, v, delta)
+        fn = cost(problem, vn)
+        finite = jnp.all(jnp.isfinite(delta)) & jnp.isfinite(fn)
+        # at the optimum the cost change is rounding noise: allow a few ulps of chi2
+        accept = finite & (fn <= f + 1e-13 * jnp.abs(f))
+        small = jnp.max(jnp.abs(delta)) <= step_tol
+        v = jax.tree.map(lambda a, b: jnp.where(accept, a, b), vn, v)
+        f = jnp.where(accept, fn, f)
+        mu = jnp.where(accept, jnp.where(mu > 1e-9, mu / 10.0, 0.0), jnp.maximum(10.0 * mu, 1e-6))
+        return v, f, mu, k + 1, accept & small
+
+    v, _, _, k, conv = jax.lax.while_loop(cond, body, (values, f0, jnp.asarray(0.0), jnp.asarray(0),
+                                                      jnp.asarray(False)))
+    return v, k, conv
+
+
+def _use_dense(solver, hessian):
+    if hessian == "auto":
+        return isinstance(solver.linear_solver, DenseCholesky)
+    return hessian == "dense"
+
+
+def _forward(problem, values0, solver, opts):
+    hessian, polish, newton_steps, step_tol = opts[:4]
     sol = _solve(problem, values0, solver)
-    v = _newton_steps(problem, sol.values, solver.linear_solver, polish) if polish else sol.values
-    return v, sol.iterations, sol.status
+    status = sol.status
+    if _use_dense(solver, hessian):
+        v, _, conv = _newton(problem, sol.values, newton_steps, step_tol)
+        # the Newton stage decides convergence (the first stage only has to reach its basin)
+        status = jnp.where(conv, CONVERGED, jnp.where(status == FAILED, FAILED, MAX_ITERS))
+    elif polish:
+        v = _newton_steps(problem, sol.values, solver.linear_solver, polish)
+    else:
+        v = sol.values
+    return v, sol.iterations, status
 
 
 @eqx.filter_custom_vjp
-def _implicit(vjp_arg, solver, polish, rtol, max_cg):
-    return _forward(*vjp_arg, solver, polish)
+def _implicit(vjp_arg, solver, opts):
+    return _forward(*vjp_arg, solver, opts)
 
 
 @_implicit.def_fwd
-def _implicit_fwd(perturbed, vjp_arg, solver, polish, rtol, max_cg):
-    out = _forward(*vjp_arg, solver, polish)
+def _implicit_fwd(perturbed, vjp_arg, solver, opts):
+    out = _forward(*vjp_arg, solver, opts)
     return out, out[0]
 
 
 @_implicit.def_bwd
-def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, polish, rtol, max_cg):
+def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, opts):
     problem, _ = vjp_arg
-    ls = solver.linear_solver
+    hessian, _, _, _, rtol, max_cg = opts
     vbar = grad_obj[0]
     zeros = jax.tree.map(jnp.zeros_like, values)
     vbar = Values(*(z if g is None else g for g, z in zip(vbar, zeros)))
     b = flatten_values(vbar)
     free = problem.free_mask()
     x = flatten_values(values)
-    matvec, precond, hvp = _exact_hessian_ops(problem, values, ls)
-    lam, _ = pcg(matvec, free * b, precond, rtol=rtol, max_iters=max_cg)
-    lam = free * lam
+    if _use_dense(solver, hessian):
+        # one Cholesky of the exact Hessian at the optimum, one solve
+        Hfull, g = exact_hessian(problem, values)
+        H, _ = _masked(problem, Hfull, g)
+        lam = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(H, lower=True), free * b) * free
+        H_lam = Hfull @ lam
+    else:
+        matvec, precond, hvp = _exact_hessian_ops(problem, values, solver.linear_solver)
+        lam, _ = pcg(matvec, free * b, precond, rtol=rtol, max_iters=max_cg)
+        lam = free * lam
+        H_lam = hvp(lam)
     _, vjp_fn = eqx.filter_vjp(lambda p: _gradient(p, x), problem)
     (g_problem,) = vjp_fn(-lam)
     # fixed variables: theta*_fixed = theta0_fixed, and theta*_free moves with them
-    g_x0 = (1.0 - free) * (b - hvp(lam))
+    g_x0 = (1.0 - free) * (b - H_lam)
     g_values0 = unflatten_values(problem, g_x0)
     p_problem, p_values0 = perturbed
     g_problem = jax.tree.map(lambda p, g: g if p else None, p_problem, g_problem)
@@ -187,39 +311,60 @@ def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, polish, rtol, ma
     return g_problem, g_values0
 
 
-def implicit_solve(problem: Problem, values: Values, solver=None, *, polish_steps: int = 2,
-                   cg_rtol: float = 1e-13, cg_max_iters: int = 50) -> ImplicitSolution:
+def first_stage_solver():
+    """The default first stage of :func:`implicit_solve`: at most 10 Levenberg-Marquardt
+    iterations (default tolerances, dense Cholesky). It only has to bring the variables into
+    the basin of the exact-Hessian Newton stage: Newton from the dead-reckoning start can end
+    in another local minimum, and LM's linear convergence is slow at the end (100 iterations
+    at sigmas 3x off still leave ``|grad f| ~ 0.4``; Newton then needs 2 steps at the true
+    sigmas, 3-4 at 2x off, 11-17 at 3x off on the two-vehicle problems)."""
+    return LevenbergMarquardt(max_iters=10)
+
+
+def implicit_solve(problem: Problem, values: Values, solver=None, *, hessian: str = "auto",
+                   newton_max_steps: int = 30, newton_step_tol: float = 1e-12,
+                   polish_steps: int = 2, cg_rtol: float = 1e-13,
+                   cg_max_iters: int = 50) -> ImplicitSolution:
     """Solve ``problem`` from ``values``; reverse-differentiable by the implicit function theorem.
 
-    The forward pass is the usual solve (default: Levenberg-Marquardt with tight tolerances,
-    dense Cholesky); the backward pass costs one build of the normal equations at the
-    optimum and a few PCG iterations on the exact Hessian, preconditioned by the solver's
-    ``linear_solver.solve_rhs`` (see the module docstring). Works under ``jit`` and ``vmap``.
+    Forward: the usual solve with ``solver`` (default :func:`first_stage_solver`, 10 LM
+    iterations at most), then Newton steps on the exact Hessian until ``grad f = 0`` to
+    rounding. The implicit gradient assumes
+    ``grad f = 0``; Gauss-Newton and LM converge only linearly at a non-zero-residual
+    optimum (rate ~0.06 at the true sigmas of the two-vehicle problems, far slower with
+    sigmas 3x off, where 100 LM iterations still end with ``|grad| ~ 0.4``), which shows in
+    finite differences; Newton converges quadratically.
 
-    The gradient is that of the exact optimum: differentiate only converged solutions
-    (check ``status == 0``); at an unconverged point it is the gradient of where the optimum
-    would be under the local quadratic model.
+    Backward (``hessian``):
+
+    - ``"dense"`` (``"auto"`` with :class:`DenseCholesky`): the exact Hessian assembled
+      from per-factor Hessians (:func:`exact_hessian`), one Cholesky, one solve. The
+      forward's Newton stage is a damped Newton with the same dense factorisation
+      (``newton_max_steps``, ``newton_step_tol`` in m / rad).
+    - ``"pcg"`` (``"auto"`` with other linear solvers, e.g. the structured
+      :class:`~jaxsam.horizontal.structured.ChainSchur`): matrix-free exact Hessian by PCG
+      preconditioned with the solver's Gauss-Newton ``solve_rhs`` (``cg_rtol``,
+      ``cg_max_iters``); the forward is polished by ``polish_steps`` such Newton steps.
+
+    Works under ``jit`` and ``vmap``. The gradient is that of the exact optimum: check
+    ``status == 0`` (for ``"dense"``: the Newton stage converged).
 
     Args:
         problem: a :class:`Problem` whose float leaves (``measurement``, ``sqrt_info``,
             ``weight``) may depend on the parameters being tuned.
         values: initial values.
         solver: :class:`GaussNewton` or :class:`LevenbergMarquardt` (any linear solver).
-        polish_steps: exact-Hessian Newton steps (PCG as in the backward pass) after the
-            solver stops. The implicit gradient assumes ``grad f = 0``; Gauss-Newton and LM
-            converge only linearly at a non-zero-residual optimum (rate ~0.06 at the true
-            sigmas of the two-vehicle problems, far slower at sigmas 2-3x off, where 60+ LM
-            iterations end ~1e-8 away), which shows in finite differences at 1e-5. Newton
-            converges quadratically: two steps reach machine precision.
-        cg_rtol, cg_max_iters: PCG tolerance (relative residual) and iteration cap of the
-            backward pass.
     """
-    solver = LevenbergMarquardt(rtol=1e-14, atol=1e-14) if solver is None else solver
+    solver = first_stage_solver() if solver is None else solver
     if not isinstance(solver, (GaussNewton, LevenbergMarquardt)):
         raise ValueError(f"implicit_solve: solver must be GaussNewton or LevenbergMarquardt, "
                          f"got {type(solver).__name__}")
+    if hessian not in ("auto", "dense", "pcg"):
+        raise ValueError(f"implicit_solve: hessian must be 'auto', 'dense' or 'pcg', got {hessian!r}")
     values = check_values(problem, values)
-    v, it, status = _implicit((problem, values), solver, int(polish_steps), cg_rtol, cg_max_iters)
+    opts = (hessian, int(polish_steps), int(newton_max_steps), float(newton_step_tol), float(cg_rtol),
+            int(cg_max_iters))
+    v, it, status = _implicit((problem, values), solver, opts)
     return ImplicitSolution(v, cost(problem, v), jax.lax.stop_gradient(it), jax.lax.stop_gradient(status))
 
 

@@ -33,16 +33,16 @@ from ..geometry import compose
 from ..horizontal.csam import NoiseParams, joint_problem
 from ..horizontal.linear import DenseSystem, linearize
 from ..horizontal.problem import Problem, Values, cost
-from ..horizontal.solver import LevenbergMarquardt
-from .implicit import implicit_solve
+from .implicit import first_stage_solver, implicit_solve
 
 __all__ = ["log_noise", "noise_from_log", "log_normaliser", "linear_logdet", "laplace_nll",
            "trajectory_error", "csam_laplace_loss", "csam_supervised_loss", "default_solver"]
 
 
 def default_solver():
-    """Levenberg-Marquardt with tight tolerances (the implicit gradient needs ``grad f = 0``)."""
-    return LevenbergMarquardt(rtol=1e-14, atol=1e-14)
+    """The first stage of :func:`implicit_solve` (:func:`~jaxsam.tuning.implicit.first_stage_solver`:
+    at most 10 LM iterations); Newton steps on the exact Hessian then bring ``grad f`` to zero."""
+    return first_stage_solver()
 
 
 def log_noise(noise: NoiseParams) -> NoiseParams:

@@ -44,9 +44,27 @@ class TuneResult(NamedTuple):
     seconds: float
 
 
-def batch_loss(loss: Callable, params, data):
-    """``mean_b loss(params, data[b])`` with ``loss`` vmapped over the leading batch axis."""
-    return jnp.mean(jax.vmap(loss, in_axes=(None, 0))(params, data))
+def _batch_size(batch_size):
+    if batch_size == "auto":
+        return 1 if jax.default_backend() == "cpu" else None
+    if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
+        raise ValueError(f"tune: batch_size must be None, 'auto' or an int >= 1, got {batch_size!r}")
+    return batch_size
+
+
+def batch_loss(loss: Callable, params, data, batch_size=None):
+    """``mean_b loss(params, data[b])`` over the leading batch axis of ``data``.
+
+    ``batch_size=None``: one ``jax.vmap`` over the batch (every run's solver loops then run to
+    the slowest run's count: right for accelerators); an int ``k``: ``lax.map`` over the batch,
+    ``k`` runs vmapped at a time (``1``: one after another, the fastest on CPU);
+    ``"auto"``: 1 on CPU, else ``None``.
+    """
+    batch_size = _batch_size(batch_size)
+    if batch_size is None:
+        return jnp.mean(jax.vmap(loss, in_axes=(None, 0))(params, data))
+    vals = jax.lax.map(lambda d: loss(params, d), data, batch_size=None if batch_size == 1 else batch_size)
+    return jnp.mean(vals)
 
 
 def _check(params0, data):
@@ -65,7 +83,8 @@ def _check(params0, data):
 
 
 def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
-         verbose: bool = True, print_fn: Callable = print, names=None) -> TuneResult:
+         verbose: bool = True, print_fn: Callable = print, names=None,
+         batch_size="auto") -> TuneResult:
     """Minimise ``mean_b loss(params, data[b])`` from ``params0`` with an optimistix minimiser.
 
     Args:
@@ -77,16 +96,18 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
         max_steps: optimiser steps at most.
         verbose: print one line per step (loss, parameters) with ``print_fn``.
         names: labels for the flattened parameters in the progress lines.
+        batch_size: how the batch is evaluated (:func:`batch_loss`; default ``"auto"``).
 
     Raises:
         ValueError: non-float or non-finite ``params0``, or data without a common batch axis.
     """
     _check(params0, data)
+    batch_size = _batch_size(batch_size)
     solver = optx.BFGS(rtol=1e-6, atol=1e-8) if solver is None else solver
     params0 = jax.tree.map(lambda x: jnp.asarray(x, dtype=jnp.float64), params0)
 
     def fn(y, args):
-        return batch_loss(loss, y, args), None
+        return batch_loss(loss, y, args, batch_size), None
 
     options, tags = {}, frozenset()
     f_struct = jax.ShapeDtypeStruct((), jnp.float64)

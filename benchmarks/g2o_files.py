@@ -108,11 +108,16 @@ def _lm_params(max_iters):
     return params
 
 
-def run_gtsam_exact(g, max_iters):
-    """GTSAM's LM on g2o's exact cost (t2v CustomFactors): the same-cost optimum."""
+def run_gtsam_exact(g, max_iters, start=None):
+    """GTSAM's LM on g2o's exact cost (t2v CustomFactors): the same-cost optimum.
+
+    ``start``: jaxsam ``Values`` to start from (default: the file's initial values). Started
+    at jaxsam's optimum it checks that GTSAM, on the same cost, evaluates the same chi2
+    there (``start_chi2``) and finds no lower one nearby.
+    """
     import gtsam
 
-    fg, gauge, initial = to_gtsam(g, se2="g2o")
+    fg, gauge, initial = to_gtsam(g, start, se2="g2o")
     full = gtsam.NonlinearFactorGraph()
     full.push_back(fg)
     full.push_back(gauge)
@@ -120,7 +125,8 @@ def run_gtsam_exact(g, max_iters):
     t0 = time.perf_counter()
     result = opt.optimize()
     return result, {"solve_s": time.perf_counter() - t0, "iterations": int(opt.iterations()),
-                    "final_chi2": 2 * fg.error(result)}
+                    "start": "file" if start is None else "jaxsam optimum",
+                    "start_chi2": 2 * fg.error(initial), "final_chi2": 2 * fg.error(result)}
 
 
 def _bearing_range_graph(g, fg):
@@ -196,6 +202,12 @@ def main(argv=None) -> int:
     p.add_argument("--gtsam-landmarks", choices=("custom", "bearing-range"), default="custom",
                    help="EDGE_SE2_XY in GTSAM's timed run: CustomFactor with g2o's exact error "
                    "(Python callbacks) or native BearingRangeFactor2D (C++, range-bearing cost)")
+    p.add_argument("--exact-start", choices=("file", "jaxsam", "auto"), default="auto",
+                   help="start of GTSAM's exact-cost run: the file's initial values, jaxsam's "
+                   "optimum (a same-cost check of that optimum: GTSAM's chi2 there and its LM "
+                   "refinement), or auto (default): jaxsam's optimum for files with landmarks, "
+                   "whose CustomFactor run from the odometry start takes hours (~1-2 min per "
+                   "LM iteration on Victoria Park), else the file's start")
     p.add_argument("--repeat", type=int, default=1,
                    help="timed solves per solver (the fastest is reported; default 1)")
     args = p.parse_args(argv)
@@ -238,14 +250,16 @@ def main(argv=None) -> int:
                   f"{gt['solve_s']:.3f} s; g2o chi2 at its optimum {gt['g2o_chi2_at_gtsam_optimum']:.10g}"
                   f" (rel. diff {rel:+.2e}, max pose diff {row['max_pose_diff']:.2e})", flush=True)
         if not args.no_gtsam and not args.no_exact:
-            re_, ex = run_gtsam_exact(g, args.max_iters)
+            from_j = args.exact_start == "jaxsam" or (args.exact_start == "auto" and g.num_points)
+            re_, ex = run_gtsam_exact(g, args.max_iters, xj if from_j else None)
             xe = from_gtsam(g, re_)
             de = xj.poses - xe.poses
             de[:, 2] = np.angle(np.exp(1j * de[:, 2]))
             ex["rel_cost_diff"] = (ex["final_chi2"] - j["final_chi2"]) / j["final_chi2"]
             ex["max_pose_diff"] = float(np.max(np.abs(de)))
             row["gtsam_g2o_cost"] = ex
-            print(f"   GTSAM on g2o's exact cost (t2v CustomFactors): chi2 {ex['final_chi2']:.10g} in "
+            print(f"   GTSAM on g2o's exact cost (t2v CustomFactors), from the {ex['start']} "
+                  f"(chi2 {ex['start_chi2']:.10g} there): chi2 {ex['final_chi2']:.10g} in "
                   f"{ex['iterations']} it, {ex['solve_s']:.2f} s; rel. diff to jaxsam "
                   f"{ex['rel_cost_diff']:+.2e}, max pose diff {ex['max_pose_diff']:.2e}", flush=True)
         rows.append(row)

@@ -105,7 +105,7 @@ def test_make_solver_auto_picks_pcg_for_large_border(monkeypatch):
     p, _ = _loop_graph()
     monkeypatch.setattr(S, "_DENSE_MAX", 10)
     assert type(S.make_solver("lm", 10, "auto", p).linear_solver).__name__ == "ChainSchur"
-    monkeypatch.setattr(S, "_BORDER_MAX", 2)
+    monkeypatch.setattr(S, "_CHAIN_FLOPS_MAX", 1.0)
     assert type(S.make_solver("lm", 10, "auto", p).linear_solver).__name__ == "BlockJacobiPCG"
     assert type(S.make_solver("lm", 10, "pcg").linear_solver).__name__ == "BlockJacobiPCG"
     with pytest.raises(ValueError, match="unknown linear solver"):

@@ -67,8 +67,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "+ dense Schur complement of the border: landmarks and loop-closure "
                         "poses), 'pcg' (matrix-free conjugate gradients, block-Jacobi preconditioned: "
                         "for pose graphs with many loop closures); 'auto' (default): dense up to "
-                        "%d variables, above it chain when its border is at most %d scalars, "
-                        "else pcg" % (_DENSE_MAX, _BORDER_MAX))
+                        "%d variables, above it chain when its border Schur complement is cheap "
+                        "(a few hundred border scalars at most), else pcg" % _DENSE_MAX)
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
                         help="edges to vertex ids no VERTEX line defines: an error (default), or "
                         "create the vertices, initialised along the EDGE_SE2 spanning tree "
@@ -79,7 +79,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # ---------------------------------------------------------------------------------------
 
 _DENSE_MAX = 3000
-_BORDER_MAX = 1000
+_CHAIN_FLOPS_MAX = 5e8   # ChainSchur's Schur complement, ~3 S b^2 + b^3 / 3 flops per step
 
 
 def _chain_schur():
@@ -91,6 +91,12 @@ def _chain_schur():
     return ChainSchur
 
 
+def _chain_flops(ls) -> float:
+    """Flops of one ChainSchur step: the border Schur complement and its Cholesky."""
+    S, b = ls.num_chain, ls.num_border
+    return 3.0 * S * b * b + b ** 3 / 3.0
+
+
 def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None):
     """The nonlinear solver object for ``method`` with the chosen linear solver.
 
@@ -98,7 +104,8 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
         linear_solver: ``"dense"`` (``DenseCholesky``), ``"chain"`` (``ChainSchur``,
             block-tridiagonal odometry chain + dense Schur complement of the border; built
             from ``problem``), ``"auto"`` (dense up to 3000 variables; above, chain if its
-            border is at most ``_BORDER_MAX`` scalars, else pcg), ``"pcg"``
+            Schur complement costs at most ``_CHAIN_FLOPS_MAX`` flops per step, i.e. a
+            small border such as two-vehicle C-SAM's, else pcg), ``"pcg"``
             (``BlockJacobiPCG``, matrix-free conjugate gradients), or a linear-solver object.
         problem: the problem (needed for ``"chain"`` and ``"auto"``).
     """
@@ -120,7 +127,7 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
             name = "dense"
             if n > _DENSE_MAX:
                 ls = cls(problem) if cls is not None else None
-                name = "chain" if ls is not None and ls.num_border <= _BORDER_MAX else "pcg"
+                name = "chain" if ls is not None and _chain_flops(ls) <= _CHAIN_FLOPS_MAX else "pcg"
         if name == "dense":
             ls = DenseCholesky()
         elif name == "pcg":

@@ -164,17 +164,19 @@ def _points_only_problem(sigmas, z):
 
 
 def test_laplace_nll_is_exact_for_a_linear_gaussian_problem():
-    from scipy import integrate, stats
-
     z = np.array([[0.1, -0.2], [0.3, 0.0], [0.15, -0.05]])
     sig = np.array([0.2, 0.3, 0.25])
     prob = _points_only_problem(jnp.asarray(sig), jnp.asarray(z))
     nll = float(laplace_nll(prob, Values(jnp.zeros((0, 3)), jnp.zeros((1, 2)))))
-    # -log of  int prod_i N(z_i; x, Sigma_i) dx  (flat prior), by quadrature
-    def dens(y, x):
-        return np.prod([stats.multivariate_normal.pdf(z[i], [x, y], np.diag([sig[i], 2 * sig[i]]) ** 2)
-                        for i in range(3)])
-    val, _ = integrate.dblquad(dens, -1.5, 1.5, -2.0, 2.0, epsabs=1e-12, epsrel=1e-10)
+    # -log of  int prod_i N(z_i; x, Sigma_i) dx  (flat prior), by the trapezoidal rule on a
+    # grid (exponentially accurate for this smooth, fast-decaying integrand)
+    x, y = np.linspace(-1.5, 1.5, 1201), np.linspace(-2.0, 2.0, 1601)
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    dens = np.ones_like(X)
+    for (zx, zy), s in zip(z, sig):
+        sx, sy = s, 2 * s
+        dens *= np.exp(-0.5 * (((zx - X) / sx) ** 2 + ((zy - Y) / sy) ** 2)) / (2 * np.pi * sx * sy)
+    val = np.trapezoid(np.trapezoid(dens, y, axis=1), x)
     assert nll == pytest.approx(-np.log(val), rel=1e-7)
 
 
@@ -183,7 +185,7 @@ def test_linear_logdet_of_dense_system_matches_numpy(tiny):
     from jaxsam.horizontal.linear import DenseCholesky, linearize
     cp = joint_problem(TINY, layout, run0)
     ls = DenseCholesky()
-    system = ls.build(cp.problem, linearize(cp.problem, cp.init))
+    system = jax.jit(lambda p, v: ls.build(p, linearize(p, v)))(cp.problem, cp.init)
     free = np.asarray(cp.problem.free_mask()) > 0
     H = np.asarray(system.H)[np.ix_(free, free)]
     assert float(linear_logdet(cp.problem, system, ls)) == pytest.approx(np.linalg.slogdet(H)[1], rel=1e-10)

@@ -32,7 +32,9 @@ SIGMA_NAMES = ("sigma_v", "sigma_vlat", "sigma_omega", "sigma_r", "sigma_beta")
 
 def add_arguments(parser):
     parser.add_argument("--out", required=True, help="output directory")
-    parser.add_argument("--runs", type=int, default=16, help="simulated C-SAM runs in the batch")
+    parser.add_argument("--runs", type=int, default=32,
+                        help="simulated C-SAM runs in the batch (32: expected standard error of the "
+                             "worst-determined sigma, sigma_vlat, ~4.5%%)")
     parser.add_argument("--num-steps", type=int, default=100, help="poses per vehicle")
     parser.add_argument("--num-landmarks", type=int, default=24)
     parser.add_argument("--max-steps", type=int, default=60, help="optimiser steps at most")
@@ -168,14 +170,14 @@ def run_sam(args, log):
 
     plain = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, LevenbergMarquardt()))
     first = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, default_solver()))
-    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 30, 1e-12))
+    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 30, 1e-7))
     f_loss = jax.jit(lambda p: loss_b(p, run0))
     vg_loss = jax.jit(jax.value_and_grad(lambda p: loss_b(p, run0)))
     timing = {}
     for where, p in (("initial", p0), ("true", log_noise(true))):
         s_plain = plain(p)
         s_first = first(p)
-        _, n_newton, _ = newton(p, s_first.values)
+        n_newton = newton(p, s_first.values)[1]
         t = {"plain_solve_iterations": int(s_plain.iterations), "plain_solve_status": int(s_plain.status),
              "first_stage_iterations": int(s_first.iterations), "newton_steps": int(n_newton)}
         for key, fn in (("plain_solve", lambda: plain(p).values), ("first_stage", lambda: first(p).values),

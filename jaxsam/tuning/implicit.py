@@ -217,20 +217,27 @@ def _newton(problem, values, max_steps, step_tol):
     ``mu`` starts at 0 (pure Newton: quadratic convergence, where Gauss-Newton is only
     linear at a non-zero-residual optimum); a step that raises the cost, or a failed
     Cholesky (``H`` not positive definite away from the optimum), is rejected and ``mu``
-    raised. Stops when an accepted step is below ``step_tol`` in every variable (m, rad).
-    Returns ``(values, steps, converged)``.
+    raised. Stops after an accepted step below ``step_tol`` in every variable (m, rad): by
+    quadratic convergence the iterate is then ~``step_tol^2`` from the optimum.
+
+    Returns ``(values, steps, converged, factor, undamped)``: ``factor`` is the Cholesky
+    factor of the last accepted step's matrix, ``undamped`` whether that step had ``mu = 0``
+    (the factor is then of the exact Hessian one tiny step before the returned values, and
+    the backward pass reuses it).
     """
     free = problem.free_mask()
     f0 = cost(problem, values)
+    n = problem.num_variables
 
     def cond(c):
         return (c[3] < max_steps) & ~c[4]
 
     def body(c):
-        v, f, mu, k, _ = c
+        v, f, mu, k, _, fac, und = c
         H, g = _masked(problem, *exact_hessian(problem, v))
         A = H + mu * jnp.diag(jnp.clip(jnp.diag(H), 1e-9, 1e32))
-        delta = -jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A, lower=True), g) * free
+        L, _ = jax.scipy.linalg.cho_factor(A, lower=True)
+        delta = -jax.scipy.linalg.cho_solve((L, True), g) * free
         vn = _retract(problem, v, delta)
         fn = cost(problem, vn)
         finite = jnp.all(jnp.isfinite(delta)) & jnp.isfinite(fn)
@@ -239,12 +246,15 @@ def _newton(problem, values, max_steps, step_tol):
         small = jnp.max(jnp.abs(delta)) <= step_tol
         v = jax.tree.map(lambda a, b: jnp.where(accept, a, b), vn, v)
         f = jnp.where(accept, fn, f)
+        fac = jnp.where(accept, L, fac)
+        und = jnp.where(accept, mu == 0.0, und)
         mu = jnp.where(accept, jnp.where(mu > 1e-9, mu / 10.0, 0.0), jnp.maximum(10.0 * mu, 1e-6))
-        return v, f, mu, k + 1, accept & small
+        return v, f, mu, k + 1, accept & small, fac, und
 
-    v, _, _, k, conv = jax.lax.while_loop(cond, body, (values, f0, jnp.asarray(0.0), jnp.asarray(0),
-                                                      jnp.asarray(False)))
-    return v, k, conv
+    init = (values, f0, jnp.asarray(0.0), jnp.asarray(0), jnp.asarray(False), jnp.eye(n),
+            jnp.asarray(False))
+    v, _, _, k, conv, fac, und = jax.lax.while_loop(cond, body, init)
+    return v, k, conv, fac, und
 
 
 def _use_dense(solver, hessian):
@@ -254,33 +264,36 @@ def _use_dense(solver, hessian):
 
 
 def _forward(problem, values0, solver, opts):
+    """``((values, iterations, status), (factor, undamped))`` (see :func:`_newton`)."""
     hessian, polish, newton_steps, step_tol = opts[:4]
     sol = _solve(problem, values0, solver)
     status = sol.status
+    fac, und = None, None
     if _use_dense(solver, hessian):
-        v, _, conv = _newton(problem, sol.values, newton_steps, step_tol)
+        v, _, conv, fac, und = _newton(problem, sol.values, newton_steps, step_tol)
         # the Newton stage decides convergence (the first stage only has to reach its basin)
         status = jnp.where(conv, CONVERGED, jnp.where(status == FAILED, FAILED, MAX_ITERS))
     elif polish:
         v = _newton_steps(problem, sol.values, solver.linear_solver, polish)
     else:
         v = sol.values
-    return v, sol.iterations, status
+    return (v, sol.iterations, status), (fac, und)
 
 
 @eqx.filter_custom_vjp
 def _implicit(vjp_arg, solver, opts):
-    return _forward(*vjp_arg, solver, opts)
+    return _forward(*vjp_arg, solver, opts)[0]
 
 
 @_implicit.def_fwd
 def _implicit_fwd(perturbed, vjp_arg, solver, opts):
-    out = _forward(*vjp_arg, solver, opts)
-    return out, out[0]
+    out, (fac, und) = _forward(*vjp_arg, solver, opts)
+    return out, (out[0], fac, und)
 
 
 @_implicit.def_bwd
-def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, opts):
+def _implicit_bwd(residuals, grad_obj, perturbed, vjp_arg, solver, opts):
+    values, fac, und = residuals
     problem, _ = vjp_arg
     hessian, _, _, _, rtol, max_cg = opts
     vbar = grad_obj[0]
@@ -290,11 +303,15 @@ def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, opts):
     free = problem.free_mask()
     x = flatten_values(values)
     if _use_dense(solver, hessian):
-        # one Cholesky of the exact Hessian at the optimum, one solve
-        Hfull, g = exact_hessian(problem, values)
-        H, _ = _masked(problem, Hfull, g)
-        lam = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(H, lower=True), free * b) * free
-        H_lam = Hfull @ lam
+        # the exact Hessian's Cholesky factor of the forward's last (undamped, tiny) Newton
+        # step: no new factorisation; a fresh one if that step was damped
+        def fresh(_):
+            H, _ = _masked(problem, *exact_hessian(problem, values))
+            return jax.scipy.linalg.cho_factor(H, lower=True)[0]
+
+        L = jax.lax.cond(und, lambda _: fac, fresh, None)
+        lam = jax.scipy.linalg.cho_solve((L, True), free * b) * free
+        H_lam = hessian_vector_product(problem, values, lam)
     else:
         matvec, precond, hvp = _exact_hessian_ops(problem, values, solver.linear_solver)
         lam, _ = pcg(matvec, free * b, precond, rtol=rtol, max_iters=max_cg)
@@ -322,7 +339,7 @@ def first_stage_solver():
 
 
 def implicit_solve(problem: Problem, values: Values, solver=None, *, hessian: str = "auto",
-                   newton_max_steps: int = 30, newton_step_tol: float = 1e-12,
+                   newton_max_steps: int = 30, newton_step_tol: float = 1e-7,
                    polish_steps: int = 2, cg_rtol: float = 1e-13,
                    cg_max_iters: int = 50) -> ImplicitSolution:
     """Solve ``problem`` from ``values``; reverse-differentiable by the implicit function theorem.
@@ -340,7 +357,9 @@ def implicit_solve(problem: Problem, values: Values, solver=None, *, hessian: st
     - ``"dense"`` (``"auto"`` with :class:`DenseCholesky`): the exact Hessian assembled
       from per-factor Hessians (:func:`exact_hessian`), one Cholesky, one solve. The
       forward's Newton stage is a damped Newton with the same dense factorisation
-      (``newton_max_steps``, ``newton_step_tol`` in m / rad).
+      (``newton_max_steps``; it stops after an accepted step below ``newton_step_tol`` in
+      m / rad, ~``newton_step_tol^2`` from the optimum), and the backward reuses the
+      factor of its last step.
     - ``"pcg"`` (``"auto"`` with other linear solvers, e.g. the structured
       :class:`~jaxsam.horizontal.structured.ChainSchur`): matrix-free exact Hessian by PCG
       preconditioned with the solver's Gauss-Newton ``solve_rhs`` (``cg_rtol``,

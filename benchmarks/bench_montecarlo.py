@@ -31,7 +31,7 @@ def main(argv=None) -> int:
     p.add_argument("--estimators", nargs="+", default=["ekf", "fej"], choices=["ekf", "fej", "sam"])
     p.add_argument("--batch", type=int, default=0, help="runs per device per call (0: runs / devices)")
     p.add_argument("--chunks", type=int, nargs="+", default=[8], help="vmap widths inside a device (0: one vmap)")
-    p.add_argument("--devices", type=int, default=None, help="host devices (default: one per core)")
+    p.add_argument("--devices", type=int, default=1, help="host devices (default 1: 2 were much slower on the shared 2-core machine)")
     p.add_argument("--no-single-thread", action="store_true", help="keep XLA's intra-op thread pool")
     p.add_argument("--sam-every", type=int, default=8, help="SAM: every k-th epoch")
     p.add_argument("--json", default=None, help="also write the results here")

@@ -3,8 +3,10 @@
 For ``--runs N`` seeded trials of a scenario (``bailey``: Tim Bailey's simulator set-up;
 ``huang``: Huang et al.'s circle; ``csam``: vehicle P of the two-vehicle C-SAM scenario),
 runs the EKF and the FEJ-EKF at every observation epoch and SAM (the solution with the
-data up to epoch ``k``, with marginals) at ``--sam-steps`` evenly spaced epochs on the first
-``--sam-runs`` trials (the same trials: run ``s`` uses ``fold_in(key, s)``), and writes
+data up to epoch ``k``, with marginals; masked factors, so one compile serves every ``k``)
+at every ``--sam-every``-th epoch (default: a grid of about ``--sam-steps`` = 40 epochs, the
+last epoch always included) on the first ``--sam-runs`` trials (default 50; the same
+trials: run ``s`` uses ``fold_in(key, s)``), and writes
 
 - ``nees_pose.png``: pose ANEES (3 dof) over time, with the two-sided 95% chi-square
   bounds for the number of runs of each estimator (the plot of Bailey et al. 2006 and
@@ -16,6 +18,11 @@ data up to epoch ``k``, with marginals) at ``--sam-steps`` evenly spaced epochs 
   bounds), ``ate`` (mean over runs of the RMS position error of the estimate at each
   evaluated epoch, m), ``runs_per_s`` (after compile) and extras (bounds, landmark ANEES,
   NIS, RPE, the filters' fractions at the SAM epochs, timings).
+
+CPU: before JAX starts, :func:`jaxsam.montecarlo.runner.configure_cpu` sets ``--cpu-devices``
+host devices (default 1) without XLA's intra-op thread pool (``--xla-threads`` keeps it).
+On the shared 2-core machine this was the fastest set-up measured: the thread pool made
+runs 5-100x slower under load, and 2 host devices were slower still.
 """
 
 from __future__ import annotations
@@ -30,9 +37,14 @@ def add_arguments(parser):
     parser.add_argument("--runs", type=int, default=100, help="Monte Carlo runs of the filters (default 100)")
     parser.add_argument("--sam-runs", type=int, default=None,
                         help="runs of SAM (default min(runs, 50)); 0 skips SAM")
-    parser.add_argument("--sam-steps", type=int, default=8, help="epochs at which SAM is solved (default 8)")
+    parser.add_argument("--sam-steps", type=int, default=40,
+                        help="about this many SAM epochs, every k-th on a grid (default 40)")
+    parser.add_argument("--sam-every", type=int, default=0, help="SAM at every k-th epoch (overrides --sam-steps)")
     parser.add_argument("--batch", type=int, default=100, help="filter runs per device per compiled batch")
+    parser.add_argument("--chunk", type=int, default=8, help="filter runs vmapped at a time (lax.map over chunks)")
     parser.add_argument("--sam-batch", type=int, default=10, help="SAM runs per device per compiled batch")
+    parser.add_argument("--cpu-devices", type=int, default=1, help="host devices on CPU (default 1)")
+    parser.add_argument("--xla-threads", action="store_true", help="keep XLA's intra-op thread pool on CPU")
     parser.add_argument("--epochs", type=int, default=0, help="truncate the scenario to this many epochs (0: all)")
     parser.add_argument("--linear-solver", choices=["auto", "chain", "dense"], default="auto",
                         help="SAM linear solver (auto: the structured chain solver when available)")
@@ -56,6 +68,9 @@ def _rate(res, n):
 
 
 def run(args) -> int:
+    from ..montecarlo.runner import configure_cpu
+    cpu_note = configure_cpu(args.cpu_devices, single_thread=not args.xla_threads)
+
     import jax
     import matplotlib
     matplotlib.use("Agg")
@@ -66,11 +81,12 @@ def run(args) -> int:
     from ..montecarlo.estimators import make_trial_fn
     from ..montecarlo.metrics import consistency_summary, fraction_inside
     from ..montecarlo.runner import monte_carlo
-    from ..montecarlo.sam import default_linear_solver
+    from ..montecarlo.sam import default_linear_solver, epoch_grid
 
     if args.runs < 1:
         raise SystemExit("jaxsam consistency: --runs must be >= 1")
     out = out_dir(args.out)
+    log(cpu_note)
     sc = _scenario(args)
     L = sc.layout
     K = L.num_epochs
@@ -81,7 +97,7 @@ def run(args) -> int:
     results, metrics = {}, {}
     for est in ("ekf", "fej"):
         res = monte_carlo(make_trial_fn(sc, est), key, args.runs, batch_per_device=args.batch,
-                          progress=not args.no_progress, desc=est)
+                          chunk=args.chunk if args.chunk > 0 else None, progress=not args.no_progress, desc=est)
         rate, how = _rate(res, args.runs)
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results[est] = (res, s)
@@ -102,11 +118,14 @@ def run(args) -> int:
             f"ATE {metrics[est]['ate']:.3f} m, {rate:.1f} runs/s")
 
     n_sam = min(args.runs, 50) if args.sam_runs is None else args.sam_runs
-    epochs = np.unique(np.round(np.linspace(1, K - 1, args.sam_steps + 1)[1:]).astype(int))
+    every = args.sam_every if args.sam_every > 0 else max(1, (K - 1) // max(args.sam_steps, 1))
+    epochs = epoch_grid(K, every)
     if n_sam > 0:
         ls = default_linear_solver(L, args.linear_solver)
+        log(f"sam: {n_sam} runs x {len(epochs)} epochs (every {every}-th of {K - 1})")
         res = monte_carlo(make_trial_fn(sc, "sam", epochs=epochs, linear_solver=ls), key, n_sam,
-                          batch_per_device=args.sam_batch, progress=not args.no_progress, desc="sam")
+                          batch_per_device=min(args.sam_batch, n_sam), chunk=1, progress=not args.no_progress,
+                          desc="sam")
         rate, how = _rate(res, n_sam)
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results["sam"] = (res, s)
@@ -119,7 +138,8 @@ def run(args) -> int:
             ate=float(np.mean(res["ate"])), ate_smoothed=float(np.mean(res["ate_smoothed"])),
             rpe_trans=float(np.mean(res["rpe_trans"])), rpe_rot=float(np.mean(res["rpe_rot"])),
             runs_per_s=rate, runs_per_s_note=how, solves_per_s=rate * len(epochs), num_runs=n_sam,
-            epochs_evaluated=epochs, steps_evaluated=int(len(epochs)), linear_solver=type(ls).__name__,
+            epochs_evaluated=epochs, steps_evaluated=int(len(epochs)), sam_every=int(every),
+            linear_solver=type(ls).__name__,
             converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])),
             compile_seconds=res.compile_seconds, seconds=res.seconds,
             sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
@@ -136,7 +156,8 @@ def run(args) -> int:
 
     metrics["scenario"] = dict(name=sc.name, num_epochs=K, dt=L.dt, num_landmarks=L.num_landmarks,
                                num_observations=int(L.obs_pose.size), config=sc.info["config"],
-                               devices=jax.device_count(), processes=jax.process_count(), seed=args.seed)
+                               devices=jax.device_count(), processes=jax.process_count(), seed=args.seed,
+                               cpu_setup=cpu_note)
     if jax.process_index() != 0:
         return 0
 

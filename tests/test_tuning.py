@@ -18,7 +18,8 @@ from jaxsam.horizontal.csam import NoiseParams, joint_problem
 from jaxsam.horizontal.problem import Values, cost, make_problem
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
 from jaxsam.tuning import (batch_loss, csam_laplace_loss, exact_hessian, flatten_values,
-                           implicit_solve, laplace_nll, linear_logdet, log_noise, noise_from_log,
+                           implicit_solve, laplace_nll, laplace_terms, linear_logdet, log_noise,
+                           noise_from_log, num_active_residuals,
                            trajectory_error, tune, unflatten_values, unrolled_gauss_newton,
                            vertical_params)
 
@@ -38,7 +39,7 @@ def _fd(f, p, h=FD_STEP):
 
 
 def _flat(g):
-    return np.array([float(x) for x in jax.tree.leaves(g)])
+    return np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in jax.tree.leaves(g)])
 
 
 def _off(sc, factors=(2, .5, 2, .5, 2)):
@@ -65,20 +66,35 @@ def _supervised_from(sc, layout, **kw):
     return loss
 
 
+def _both_from(sc, layout):
+    """``[loss (a), loss (b)]`` of one solve started at ``v0`` (loss (b) per residual, as
+    :func:`csam_laplace_loss`), the optimum as aux."""
+
+    def losses(q, d, v0):
+        cp = joint_problem(sc, layout, d, noise_from_log(q))
+        sol = implicit_solve(cp.problem, v0)
+        lb = laplace_terms(cp.problem, sol.values) / num_active_residuals(cp.problem)
+        return jnp.stack([trajectory_error(cp, sol.values, d.truth_world), lb]), sol
+
+    return losses
+
+
 @pytest.fixture(scope="module")
-def sup(tiny):
-    """Compiled ``value_and_grad`` of loss (a) (with the solution as aux) and the initial values."""
+def both(tiny):
+    """One compiled function: values ``(2,)`` of losses (a) and (b), their gradients (a pytree
+    with a leading axis of 2, by two reverse passes through one solve) and the solution."""
     layout = tiny[0]
-    vg = jax.jit(jax.value_and_grad(_supervised_from(TINY, layout), has_aux=True))
-    init = jax.jit(lambda d: joint_problem(TINY, layout, d).init)
-    return vg, init
+    losses = _both_from(TINY, layout)
+
+    def value_and_jac(q, d, v0):
+        vals, vjp, sol = jax.vjp(lambda q: losses(q, d, v0), q, has_aux=True)
+        (jac,) = jax.vmap(vjp)(jnp.eye(2))
+        return vals, jac, sol
+
+    return jax.jit(value_and_jac), jax.jit(lambda d: joint_problem(TINY, layout, d).init)
 
 
-@pytest.fixture(scope="module")
-def laplace(tiny):
-    return jax.jit(jax.value_and_grad(csam_laplace_loss(TINY, tiny[0])))
-
-
+@pytest.mark.slow  # the FD gradient tests check it too (a wrong H gives a wrong gradient)
 def test_exact_hessian_matches_autodiff(tiny):
     layout, _, run0, p = tiny
     cp = joint_problem(TINY, layout, run0, noise_from_log(p))
@@ -90,36 +106,34 @@ def test_exact_hessian_matches_autodiff(tiny):
     np.testing.assert_allclose(np.asarray(g), np.asarray(jax.grad(f)(x)), rtol=1e-10, atol=1e-8)
 
 
-def test_supervised_gradient_matches_fd_and_converges(tiny, sup):
+@pytest.mark.parametrize("which", [0, 1], ids=["supervised_a", "laplace_b"])
+def test_gradient_matches_fd(tiny, both, which):
     layout, data, run0, p = tiny
-    vg, init = sup
+    vj, init = both
     v0 = init(run0)
-    (val, sol), G = vg(p, run0, v0)
+    vals, jac, sol = vj(p, run0, v0)
     assert int(sol.status) == 0
-    fd = _fd(lambda q: vg(q, run0, v0)[0][0], p)
-    np.testing.assert_allclose(_flat(G), fd, rtol=1e-5, atol=1e-12)
+    fd = _fd(lambda q: vj(q, run0, v0)[0][which], p)
+    np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[which], jac)), fd, rtol=1e-5, atol=1e-12)
 
 
-def test_laplace_gradient_matches_fd(tiny, laplace):
-    layout, data, run0, p = tiny
-    _, G = laplace(p, run0)
-    fd = _fd(lambda q: laplace(q, run0)[0], p)
-    np.testing.assert_allclose(_flat(G), fd, rtol=1e-5, atol=1e-10)
-
-
-def test_gradient_at_3x_off_sigmas_matches_fd(tiny, laplace):
-    # the CLI's start: 100 tight LM iterations there end |grad f| ~ 1e-3 away from the
+def test_gradient_at_3x_off_sigmas_matches_fd(tiny, both):
+    # the CLI's start: 100 tight LM iterations there ended |grad f| ~ 1e-3 away from the
     # optimum, which gave 1.4e-3 against FD before the exact-Newton stage
     layout, data, run0, _ = tiny
+    vj, init = both
+    v0 = init(run0)
     p3 = _off(TINY, (3, 1 / 3, 3, 1 / 3, 3))
-    _, G = laplace(p3, run0)
-    fd = _fd(lambda q: laplace(q, run0)[0], p3)
-    np.testing.assert_allclose(_flat(G), fd, rtol=1e-5, atol=1e-10)
+    vals, jac, sol = vj(p3, run0, v0)
+    assert int(sol.status) == 0
+    for which in (0, 1):
+        fd = _fd(lambda q: vj(q, run0, v0)[0][which], p3)
+        np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[which], jac)), fd, rtol=1e-5, atol=1e-12)
 
 
-def test_implicit_gradient_equals_unrolled(tiny, sup):
+def test_implicit_gradient_equals_unrolled(tiny, both):
     layout, data, run0, _ = tiny
-    vg, init = sup
+    vj, init = both
     pt = log_noise(NoiseParams.from_scenario(TINY))
 
     def unrolled(q):
@@ -128,31 +142,30 @@ def test_implicit_gradient_equals_unrolled(tiny, sup):
 
     # at the true sigmas Gauss-Newton converges fast (rate ~0.06): 30 steps reach the fixed point
     GU = _flat(jax.jit(jax.grad(unrolled))(pt))
-    np.testing.assert_allclose(_flat(vg(pt, run0, init(run0))[1]), GU, rtol=1e-6, atol=1e-14)
+    G = _flat(jax.tree.map(lambda x: x[0], vj(pt, run0, init(run0))[1]))
+    np.testing.assert_allclose(G, GU, rtol=1e-6, atol=1e-14)
 
 
-def test_no_nan_at_zero_turn_rate_and_at_the_optimum(tiny, sup, laplace):
+def test_no_nan_at_zero_turn_rate_and_at_the_optimum(tiny, both):
     layout, data, run0, p = tiny
-    vg, init = sup
+    vj, init = both
     straight = run0._replace(controls=run0.controls.at[..., 2].set(0.0))  # omega = 0 exactly
-    (_, sol), g_straight = vg(p, straight, init(straight))
-    assert int(sol.status) == 0 and np.all(np.isfinite(_flat(g_straight)))
-    assert np.all(np.isfinite(_flat(laplace(p, straight)[1])))
-    (_, sol), g_init = vg(p, run0, init(run0))
-    # start the solve at the converged optimum: same gradient, no NaN
-    (_, sol2), g_opt = vg(p, run0, sol.values)
-    assert int(sol2.status) == 0 and np.all(np.isfinite(_flat(g_opt)))
-    np.testing.assert_allclose(_flat(g_opt), _flat(g_init), rtol=1e-7)
+    _, jac, sol = vj(p, straight, init(straight))
+    assert int(sol.status) == 0 and np.all(np.isfinite(_flat(jac)))
+    _, jac_init, sol = vj(p, run0, init(run0))
+    # start the solve at the converged optimum: same gradients, no NaN
+    _, jac_opt, sol2 = vj(p, run0, sol.values)
+    assert int(sol2.status) == 0 and np.all(np.isfinite(_flat(jac_opt)))
+    np.testing.assert_allclose(_flat(jac_opt), _flat(jac_init), rtol=1e-7)
 
 
-def test_vmap_of_gradient_equals_loop(tiny, sup):
+def test_vmap_of_gradient_equals_loop(tiny, both):
     layout, data, run0, p = tiny
-    vg, init = sup
+    vj, init = both
     v0 = jax.vmap(init)(data)
-    loss = _supervised_from(TINY, layout)
-    batched = jax.jit(jax.vmap(jax.grad(lambda q, d, v: loss(q, d, v)[0]), in_axes=(None, 0, 0)))(p, data, v0)
+    batched = jax.jit(jax.vmap(vj, in_axes=(None, 0, 0)))(p, data, v0)[1]
     for b in range(2):
-        one = vg(p, jax.tree.map(lambda x: x[b], data), jax.tree.map(lambda x: x[b], v0))[1]
+        one = vj(p, jax.tree.map(lambda x: x[b], data), jax.tree.map(lambda x: x[b], v0))[1]
         np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[b], batched)), _flat(one), rtol=1e-9, atol=1e-15)
 
 

@@ -12,11 +12,12 @@
 from .ekf import VERTICAL_TRUE_FIELDS, vertical_nll_loss, vertical_params
 from .implicit import (ImplicitSolution, exact_hessian, flatten_values, hessian_vector_product, implicit_solve,
                        pcg, unflatten_values, unrolled_gauss_newton)
-from .losses import (csam_laplace_loss, csam_supervised_loss, default_solver, laplace_nll,
+from .losses import (csam_laplace_loss, csam_supervised_loss, default_solver, laplace_nll, laplace_terms,
+                     num_active_residuals,
                      linear_logdet, log_noise, log_normaliser, noise_from_log, trajectory_error)
 from .tune import TuneResult, batch_loss, tune
 
-__all__ = ["implicit_solve", "ImplicitSolution", "unrolled_gauss_newton", "flatten_values",
+__all__ = ["laplace_terms", "num_active_residuals", "implicit_solve", "ImplicitSolution", "unrolled_gauss_newton", "flatten_values",
            "unflatten_values", "hessian_vector_product", "exact_hessian", "pcg", "laplace_nll", "linear_logdet",
            "log_normaliser", "log_noise", "noise_from_log", "trajectory_error", "csam_laplace_loss",
            "csam_supervised_loss", "default_solver", "vertical_nll_loss", "vertical_params",

@@ -31,12 +31,12 @@ import jax.numpy as jnp
 
 from ..geometry import compose
 from ..horizontal.csam import NoiseParams, joint_problem
-from ..horizontal.linear import DenseSystem, linearize
+from ..horizontal.linear import DenseCholesky, DenseSystem, linearize
 from ..horizontal.problem import Problem, Values, cost
 from .implicit import first_stage_solver, implicit_solve
 
-__all__ = ["log_noise", "noise_from_log", "log_normaliser", "linear_logdet", "laplace_nll",
-           "trajectory_error", "csam_laplace_loss", "csam_supervised_loss", "default_solver"]
+__all__ = ["log_noise", "noise_from_log", "log_normaliser", "linear_logdet", "laplace_nll", "laplace_terms",
+           "trajectory_error", "num_active_residuals", "csam_laplace_loss", "csam_supervised_loss", "default_solver"]
 
 
 def default_solver():
@@ -87,8 +87,23 @@ def linear_logdet(problem: Problem, system, linear_solver=None) -> jax.Array:
                     "the Laplace loss needs log det H")
 
 
-def _num_active_residuals(problem: Problem):
+def num_active_residuals(problem: Problem):
+    """Scalar residuals of the active factors (``weight > 0``)."""
     return sum(jnp.sum(g.weight > 0) * g.dim for g in problem.groups)
+
+
+def laplace_terms(problem: Problem, optimum: Values, linear_solver=None) -> jax.Array:
+    """The Laplace ``-log p(z | sigma)`` (loss b, see module doc) given the ``optimum``.
+
+    Differentiable through ``optimum`` (e.g. :func:`implicit_solve`'s values) and the
+    problem's float leaves. ``linear_solver`` builds ``J^T J`` (default dense Cholesky).
+    """
+    ls = DenseCholesky() if linear_solver is None else linear_solver
+    system = ls.build(problem, linearize(problem, optimum))
+    m = num_active_residuals(problem)
+    n = jnp.sum(problem.free_mask())
+    return (0.5 * cost(problem, optimum) - log_normaliser(problem)
+            + 0.5 * linear_logdet(problem, system, ls) + 0.5 * (m - n) * jnp.log(2.0 * jnp.pi))
 
 
 def laplace_nll(problem: Problem, values: Values, solver=None, **solve_kw) -> jax.Array:
@@ -99,12 +114,7 @@ def laplace_nll(problem: Problem, values: Values, solver=None, **solve_kw) -> ja
     """
     solver = default_solver() if solver is None else solver
     sol = implicit_solve(problem, values, solver, **solve_kw)
-    ls = solver.linear_solver
-    system = ls.build(problem, linearize(problem, sol.values))
-    m = _num_active_residuals(problem)
-    n = jnp.sum(problem.free_mask())
-    return (0.5 * cost(problem, sol.values) - log_normaliser(problem)
-            + 0.5 * linear_logdet(problem, system, ls) + 0.5 * (m - n) * jnp.log(2.0 * jnp.pi))
+    return laplace_terms(problem, sol.values, solver.linear_solver)
 
 
 def trajectory_error(csam, values: Values, truth_world) -> jax.Array:
@@ -128,7 +138,7 @@ def csam_laplace_loss(scenario, layout, solver=None, **solve_kw):
 
     def loss(log_params, data):
         cp = joint_problem(scenario, layout, data, noise_from_log(log_params))
-        m = _num_active_residuals(cp.problem)
+        m = num_active_residuals(cp.problem)
         return laplace_nll(cp.problem, cp.init, solver, **solve_kw) / m
 
     return loss

@@ -67,6 +67,30 @@ def log_normaliser(problem: Problem) -> jax.Array:
     return total
 
 
+@jax.custom_vjp
+def logdet_spd(H) -> jax.Array:
+    """``log det H`` of a symmetric positive definite ``(n, n)`` matrix, by Cholesky.
+
+    Reverse mode uses ``d log det H = tr(H^-1 dH)``: the cotangent of ``H`` is
+    ``H^-1 = L^-T L^-1`` from the forward's factor (one triangular solve and one GEMM),
+    cheaper than differentiating through the Cholesky factorisation.
+    """
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(H))))
+
+
+def _logdet_fwd(H):
+    L = jnp.linalg.cholesky(H)
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L))), L
+
+
+def _logdet_bwd(L, g):
+    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[-1]), lower=True)
+    return (g * (Linv.T @ Linv),)
+
+
+logdet_spd.defvjp(_logdet_fwd, _logdet_bwd)
+
+
 def linear_logdet(problem: Problem, system, linear_solver=None) -> jax.Array:
     """``log det H`` of the normal equations ``system`` over the free variables.
 
@@ -80,8 +104,7 @@ def linear_logdet(problem: Problem, system, linear_solver=None) -> jax.Array:
     if callable(fn):
         return fn(problem, system)
     if isinstance(system, DenseSystem):
-        L = jnp.linalg.cholesky(system.H)
-        return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L)))
+        return logdet_spd(system.H)
     raise TypeError(f"linear_logdet: {type(linear_solver).__name__} builds a "
                     f"{type(system).__name__} and has no logdet(problem, system) method; "
                     "the Laplace loss needs log det H")

@@ -267,13 +267,15 @@ def test_full_size_gradients_match_fd_dense_and_pcg():
     G = _flat(vg(p, run0)[1])
     np.testing.assert_allclose(G, _fd(lambda q: vg(q, run0)[0], p), rtol=1e-5, atol=1e-10)
     # the matrix-free PCG backward with the structured solver's Gauss-Newton preconditioner
+    # (its forward polish is a fixed number of undamped Newton steps: at the true sigmas,
+    # where LM itself converges)
+    pt = log_noise(NoiseParams.from_scenario(sc))
     ls = ChainSchur(joint_problem(sc, layout, run0).problem)
-    loss = _supervised_from(sc, layout, solver=LevenbergMarquardt(max_iters=10, linear_solver=ls),
-                            polish_steps=4)
+    loss = _supervised_from(sc, layout, solver=LevenbergMarquardt(linear_solver=ls), polish_steps=2)
     loss_d = _supervised_from(sc, layout)
     v0 = joint_problem(sc, layout, run0).init
-    g_pcg = jax.jit(jax.grad(lambda q: loss(q, run0, v0)[0]))(p)
-    g_dense = jax.jit(jax.grad(lambda q: loss_d(q, run0, v0)[0]))(p)
+    g_pcg = jax.jit(jax.grad(lambda q: loss(q, run0, v0)[0]))(pt)
+    g_dense = jax.jit(jax.grad(lambda q: loss_d(q, run0, v0)[0]))(pt)
     np.testing.assert_allclose(_flat(g_pcg), _flat(g_dense), rtol=1e-6)
 
 

@@ -610,19 +610,17 @@ def _landmark_rmse(lms, truth, Tf):
 # --------------------------------------------------------------------------- solving
 
 def _solver(linear: str, problem=None):
-    """Levenberg-Marquardt with the chosen linear solver (``chain`` needs the problem)."""
-    if linear == "auto":
-        try:
-            from ..horizontal.structured import ChainSchur  # noqa: F401
-            linear = "chain"
-        except ImportError:  # pragma: no cover
-            linear = "dense"
-    if linear == "chain" and problem is not None:
-        from ..horizontal.structured import ChainSchur
-        return LevenbergMarquardt(max_iters=60, linear_solver=ChainSchur(problem))
-    if linear not in ("dense", "chain"):
-        raise ValueError(f"mrclam: unknown linear solver {linear!r} (dense, chain, auto)")
-    return LevenbergMarquardt(max_iters=60, linear_solver=DenseCholesky())
+    """Levenberg-Marquardt (60 iterations) with the chosen linear solver.
+
+    ``auto``: the chain + Schur solver (a robot's own SAM: one chain, a border of landmarks)
+    unless its border Schur complement is expensive, as with the rendezvous of five robots,
+    then matrix-free PCG (:func:`jaxsam.experiments.solve.make_solver` with no dense range).
+    """
+    from .solve import make_solver
+
+    if linear not in ("auto", "dense", "chain", "pcg"):
+        raise ValueError(f"mrclam: unknown linear solver {linear!r} (dense, chain, pcg, auto)")
+    return make_solver("lm", 60, linear, problem, dense_max=0)
 
 
 def _padded(tp, pad):
@@ -837,10 +835,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robot subjects to use (default: all with odometry)")
     parser.add_argument("--train-fraction", type=float, default=0.2,
                         help="fraction of each robot's keyframes whose ground truth sets the noise")
-    parser.add_argument("--linear-solver", choices=("auto", "dense", "chain"), default="auto",
-                        help="linear solver of the Levenberg-Marquardt step: dense Cholesky, or "
-                        "chain (block-tridiagonal pose chains + dense Schur border, "
-                        "jaxsam.horizontal.structured.ChainSchur); auto: chain when available")
+    parser.add_argument("--linear-solver", choices=("auto", "dense", "chain", "pcg"), default="auto",
+                        help="linear solver of the Levenberg-Marquardt step: dense Cholesky, chain "
+                        "(block-tridiagonal pose chains + dense Schur border, ChainSchur), pcg "
+                        "(matrix-free conjugate gradients, BlockJacobiPCG); auto: chain, or pcg when "
+                        "the chain's border is expensive (the five-robot rendezvous)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
 
 

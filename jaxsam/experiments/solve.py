@@ -97,7 +97,8 @@ def _chain_flops(ls) -> float:
     return 3.0 * S * b * b + b ** 3 / 3.0
 
 
-def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None):
+def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None,
+                dense_max: int | None = None):
     """The nonlinear solver object for ``method`` with the chosen linear solver.
 
     Args:
@@ -108,6 +109,7 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
             small border such as two-vehicle C-SAM's, else pcg), ``"pcg"``
             (``BlockJacobiPCG``, matrix-free conjugate gradients), or a linear-solver object.
         problem: the problem (needed for ``"chain"`` and ``"auto"``).
+        dense_max: ``"auto"`` uses dense Cholesky up to this many variables (default 3000).
     """
     from ..horizontal import BlockJacobiPCG, DenseCholesky, GaussNewton, LevenbergMarquardt
 
@@ -125,7 +127,7 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
         if name == "auto":
             n = 0 if problem is None else problem.num_variables
             name = "dense"
-            if n > _DENSE_MAX:
+            if n > (_DENSE_MAX if dense_max is None else dense_max):
                 ls = cls(problem) if cls is not None else None
                 name = "chain" if ls is not None and _chain_flops(ls) <= _CHAIN_FLOPS_MAX else "pcg"
         if name == "dense":

@@ -1,5 +1,7 @@
 """Execute every notebook in ``notebooks/`` top to bottom with small settings (JAXSAM_NB_SMALL=1).
 
+The tuning notebook is marked slow (``-m slow``); the others run in the default set.
+
 A notebook that raises fails the test with the failing cell's traceback; the notebooks are
 never stored with outputs, so this is what keeps them from rotting.
 """
@@ -21,8 +23,13 @@ def test_notebooks_exist():
     assert any("csam" in n for n in names), names
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+# the tuning notebook takes minutes even with small settings (a BFGS fit through the
+# solver): slow; the others run in the default set (~20 s each on 2 cores)
+SLOW = {"04_noise_tuning"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.stem in SLOW else p
+                                  for p in NOTEBOOKS], ids=[p.stem for p in NOTEBOOKS])
 def test_notebook_runs(path, monkeypatch, tmp_path):
     monkeypatch.setenv("JAXSAM_NB_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")

@@ -274,8 +274,9 @@ def test_full_size_gradients_match_fd_dense_and_pcg():
     loss = _supervised_from(sc, layout, solver=LevenbergMarquardt(linear_solver=ls), polish_steps=2)
     loss_d = _supervised_from(sc, layout)
     v0 = joint_problem(sc, layout, run0).init
-    g_pcg = jax.jit(jax.grad(lambda q: loss(q, run0, v0)[0]))(pt)
-    g_dense = jax.jit(jax.grad(lambda q: loss_d(q, run0, v0)[0]))(pt)
+    # v0 passed as an argument: check_values cannot test a closed-over constant under jit
+    g_pcg = jax.jit(jax.grad(lambda q, v: loss(q, run0, v)[0]))(pt, v0)
+    g_dense = jax.jit(jax.grad(lambda q, v: loss_d(q, run0, v)[0]))(pt, v0)
     np.testing.assert_allclose(_flat(g_pcg), _flat(g_dense), rtol=1e-6)
 
 

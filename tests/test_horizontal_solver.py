@@ -224,3 +224,7 @@ def test_bad_problem_inputs_raise_named_errors():
     with pytest.raises(ValueError, match="different graph"):
         q = hz.make_problem(2, 4, [hz.point_factors([1], [2], np.zeros((1, 2)))], fixed_poses=[0])
         hz.stack_problems([p, q])
+    # initial values captured as constants by a jitted caller are validated, not traced
+    from jaxsam.horizontal.problem import check_values
+    v0 = Values(jnp.ones((2, 3)), jnp.zeros((4, 2)))
+    assert float(jax.jit(lambda: check_values(p, v0).poses.sum())()) == 6.0

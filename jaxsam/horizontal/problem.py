@@ -135,8 +135,10 @@ def check_values(problem: Problem, values: Values) -> Values:
         raise ValueError(f"values.poses: expected shape ({problem.num_poses}, 3), got {poses.shape}")
     if points.shape != (problem.num_points, 2):
         raise ValueError(f"values.points: expected shape ({problem.num_points}, 2), got {points.shape}")
-    for name, a in (("poses", poses), ("points", points)):
-        if not isinstance(a, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(a))):
+    for name, a in (("poses", values.poses), ("points", values.points)):
+        # NumPy on concrete inputs only: inside a jit trace even a captured constant's
+        # jnp result is a tracer
+        if not isinstance(a, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(a))):
             raise ValueError(f"values.{name}: non-finite initial value")
     return Values(poses, points)
 

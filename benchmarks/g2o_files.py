@@ -32,27 +32,7 @@ For each file:
 
 Figures measured on a shared 2-core CPU vary with the load; run it alone for timings.
 
-Measured 2026-12-14 on the shared 2-core machine at load average 14-22 (so the absolute
-times are several times those of an idle machine; both solvers ran in the same process):
-
-========  =====  =========  ============  ===  =========  ==========  ==  ========  ==========
-file      poses  linear     jaxsam chi2   it   jaxsam s   GTSAM chi2  it  GTSAM s   same-cost
-                 solver                                   (own cost)                rel. diff
-========  =====  =========  ============  ===  =========  ==========  ==  ========  ==========
-Intel     1728   dense      45.00469581   6    67.0       45.004233   4   0.214     -
-Intel     1728   chain      45.00469581   6    32.9       45.004233   4   0.164     +2.8e-14
-M3500     3500   chain      3549.036796   14   615        3549.0411   4   2.40      -5.9e-15
-Victoria  6969   chain      24759.45311   146  302        176968.7    184 72.9 (BR) (see below)
-========  =====  =========  ============  ===  =========  ==========  ==  ========  ==========
-
-"same-cost rel. diff": GTSAM's LM on g2o's exact cost (t2v CustomFactors) against jaxsam's
-final chi2. g2o's chi2 at GTSAM's *native* optimum: Intel 45.00482635 (+2.9e-6), M3500
-3900.94 (+9.9e-2: the edge on line 4068, ``EDGE_SE2 1316 1330``, has an information
-eigenvalue of 3.8e8, which turns the tiny Logmap/t2v difference into ~224 of chi2).
-Victoria Park from its odometry start: jaxsam converged (status 0) after 146 iterations;
-GTSAM with native BearingRange landmarks (a different cost) stopped after 184 iterations at
-its own chi2 176969 (g2o chi2 163493), while its own cost at jaxsam's optimum is 29298:
-GTSAM's LM ended in a worse place, so no 1e-6 comparison holds there.
+Measured figures (jaxsam vs GTSAM time, the same-cost checks) are in benchmarks/README.md.
 """
 
 from __future__ import annotations

@@ -12,7 +12,6 @@ and at sigmas 3x off (the ``jaxsam tune`` start), with the load average.
 
 import argparse
 import os
-import time
 
 import jax
 import jax.numpy as jnp
@@ -21,21 +20,12 @@ import jaxsam  # noqa: F401  (float64)
 from jaxsam.horizontal.csam import NoiseParams, joint_problem
 from jaxsam.horizontal.linear import DenseCholesky, linearize
 from jaxsam.horizontal.solver import LevenbergMarquardt, _solve
+from jaxsam.experiments.tune import _time
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
 from jaxsam.tuning import (csam_laplace_loss, csam_supervised_loss, default_solver, exact_hessian,
                            linear_logdet, log_noise, noise_from_log)
 from jaxsam.tuning.implicit import _masked, _newton
 
-
-def _time(fn, reps):
-    jax.block_until_ready(fn())
-    ts, cs = [], []
-    for _ in range(reps):
-        t, c = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn())
-        ts.append(time.perf_counter() - t)
-        cs.append(time.process_time() - c)
-    return min(ts), min(cs)
 
 
 def main():

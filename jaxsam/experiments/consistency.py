@@ -67,6 +67,21 @@ def _rate(res, n):
     return n / res.compile_seconds, "single batch: includes compile"
 
 
+def _common_metrics(res, s, rate, how) -> dict:
+    """``metrics.json`` entries every estimator has (``s``: :func:`consistency_summary`)."""
+    return dict(
+        anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
+        fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
+        anees_pose_max=float(np.max(s["anees_pose"])),
+        anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
+        fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
+        ate=float(np.mean(res["ate"])), rpe_trans=float(np.mean(res["rpe_trans"])),
+        rpe_rot=float(np.mean(res["rpe_rot"])), runs_per_s=rate, runs_per_s_note=how,
+        compile_seconds=res.compile_seconds, seconds=res.seconds,
+        sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
+        rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
+
+
 def run(args) -> int:
     from ..montecarlo.runner import configure_cpu
     cpu_note = configure_cpu(args.cpu_devices, single_thread=not args.xla_threads)
@@ -102,17 +117,8 @@ def run(args) -> int:
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results[est] = (res, s)
         nis = float(np.sum(res["nis"]) / max(np.sum(res["nis_dof"]), 1))
-        metrics[est] = dict(
-            anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
-            fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
-            anees_pose_max=float(np.max(s["anees_pose"])),
-            anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
-            fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
-            ate=float(np.mean(res["ate"])), rpe_trans=float(np.mean(res["rpe_trans"])),
-            rpe_rot=float(np.mean(res["rpe_rot"])), nis_per_dof=nis, runs_per_s=rate, runs_per_s_note=how,
-            num_runs=args.runs, steps_evaluated=K - 1, compile_seconds=res.compile_seconds,
-            seconds=res.seconds, sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
-            rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
+        metrics[est] = dict(_common_metrics(res, s, rate, how), nis_per_dof=nis,
+                            num_runs=args.runs, steps_evaluated=K - 1)
         log(f"{est}: ANEES pose final {s['anees_pose_final']:.2f} (95% bounds {s['bounds_pose'][0]:.2f}-"
             f"{s['bounds_pose'][1]:.2f}), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% of steps, "
             f"ATE {metrics[est]['ate']:.3f} m, {rate:.1f} runs/s")
@@ -130,20 +136,11 @@ def run(args) -> int:
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results["sam"] = (res, s)
         metrics["sam"] = dict(
-            anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
-            fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
-            anees_pose_max=float(np.max(s["anees_pose"])),
-            anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
-            fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
-            ate=float(np.mean(res["ate"])), ate_smoothed=float(np.mean(res["ate_smoothed"])),
-            rpe_trans=float(np.mean(res["rpe_trans"])), rpe_rot=float(np.mean(res["rpe_rot"])),
-            runs_per_s=rate, runs_per_s_note=how, solves_per_s=rate * len(epochs), num_runs=n_sam,
+            _common_metrics(res, s, rate, how), ate_smoothed=float(np.mean(res["ate_smoothed"])),
+            solves_per_s=rate * len(epochs), num_runs=n_sam,
             epochs_evaluated=epochs, steps_evaluated=int(len(epochs)), sam_every=int(every),
             linear_solver=type(ls).__name__,
-            converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])),
-            compile_seconds=res.compile_seconds, seconds=res.seconds,
-            sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
-            rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
+            converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])))
         log(f"sam: ANEES pose final {s['anees_pose_final']:.2f} (bounds {s['bounds_pose'][0]:.2f}-"
             f"{s['bounds_pose'][1]:.2f}, {n_sam} runs), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% "
             f"of {len(epochs)} epochs, ATE {metrics['sam']['ate']:.3f} m, {rate:.2f} runs/s")

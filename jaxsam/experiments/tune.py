@@ -282,6 +282,19 @@ def run_ekf(args, log):
     }, (hist, names)
 
 
+def _plot_history(ax, hist, names, tol, title):
+    """Fitted sigma / true over the optimiser's iterations, with the +-tol target band."""
+    for i, n in enumerate(names):
+        ax.plot(hist[:, i], marker=".", label=n)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.axhspan(1.0 - tol, 1.0 + tol, color="0.85", zorder=0, label=f"±{tol:.0%}")
+    ax.set_yscale("log")
+    ax.set_xlabel("BFGS iteration")
+    ax.set_ylabel("sigma / true")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+
+
 def run(args) -> int:
     import matplotlib
     matplotlib.use("Agg")
@@ -313,28 +326,11 @@ def run(args) -> int:
 
     ncol = 1 if ekf_hist is None else 2
     fig, axes = plt.subplots(1, ncol, figsize=(6.5 * ncol, 4.2), squeeze=False)
-    ax = axes[0, 0]
-    for i, n in enumerate(SIGMA_NAMES):
-        ax.plot(sam_hist[:, i], marker=".", label=n)
-    ax.axhline(1.0, color="k", lw=0.8)
-    ax.axhspan(0.9, 1.1, color="0.85", zorder=0, label="±10%")
-    ax.set_yscale("log")
-    ax.set_xlabel("BFGS iteration")
-    ax.set_ylabel("sigma / true")
-    ax.set_title(f"C-SAM, Laplace NLL (b), {args.runs} runs")
-    ax.legend(fontsize=8)
+    _plot_history(axes[0, 0], sam_hist, SIGMA_NAMES, 0.10, f"C-SAM, Laplace NLL (b), {args.runs} runs")
     if ekf_hist is not None:
         hist, names = ekf_hist
-        ax = axes[0, 1]
-        for i, n in enumerate(names):
-            ax.plot(hist[:, i], marker=".", label=n)
-        ax.axhline(1.0, color="k", lw=0.8)
-        ax.axhspan(0.85, 1.15, color="0.85", zorder=0, label="±15%")
-        ax.set_yscale("log")
-        ax.set_xlabel("BFGS iteration")
-        ax.set_ylabel("sigma / true")
-        ax.set_title(f"vertical EKF, innovation NLL (c), {args.ekf_runs} drives")
-        ax.legend(fontsize=8)
+        _plot_history(axes[0, 1], hist, names, 0.15,
+                      f"vertical EKF, innovation NLL (c), {args.ekf_runs} drives")
     fig.tight_layout()
     _atomic_write(os.path.join(args.out, "params.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
     plt.close(fig)

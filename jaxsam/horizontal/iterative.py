@@ -155,6 +155,8 @@ class BlockJacobiPCG(eqx.Module):
                 ps = [(o, idx) for s, o, idx in zip(grp.slots, offs, grp.indices) if s == POSE]
                 for a in range(len(ps)):
                     for b in range(len(ps)):
+                        if a == b:   # a slot with itself is a diagonal block (done above)
+                            continue
                         (oa, ia), (ob, ib) = ps[a], ps[b]
                         # H[ia, ib] with ia = ib + 1 lands in sub[ia]
                         hit = (ia == ib + 1).astype(Jc.dtype)

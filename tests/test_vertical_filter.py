@@ -49,6 +49,14 @@ def test_filter_runs_and_is_consistent_on_flat_ground(setup):
     assert err_ekf < 0.5 * err_imu
     # per-step NLL terms are the Gaussian innovation terms: finite
     assert bool(jnp.isfinite(out.nll)) and out.nll_steps.shape == (DRIVE.n_steps,)
+    # the sensor-row NLL leaves out the rear-wheel / grid rows, which were used here
+    used = np.asarray(out.flags.used)
+    assert used[:, n_sensor_groups(setup["vehicle"]):].any()
+    assert bool(jnp.isfinite(out.nll_sensors)) and abs(float(out.nll_sensors - out.nll)) > 1.0
+
+
+def n_sensor_groups(vehicle):
+    return vehicle.n_lasers + 2  # laser i, IMU, gyro come first (measurement_groups)
 
 
 def test_gating_fires_on_a_step_and_not_on_flat_ground(setup):
@@ -159,6 +167,7 @@ def test_linear_special_case_equals_exact_kalman_filter(setup):
     np.testing.assert_allclose(np.asarray(out.mean)[:, r], xs, rtol=1e-7, atol=1e-12)
     np.testing.assert_allclose(np.asarray(out.cov)[:, r, r], Ps, rtol=1e-6, atol=1e-11)
     assert float(out.nll) == pytest.approx(nll, rel=1e-9)
+    assert float(out.nll_sensors) == pytest.approx(nll, rel=1e-9)  # IMU and gyro: all sensor rows
     assert np.asarray(out.flags.used)[:, 2:4].all() and not np.asarray(out.flags.used)[:, :2].any()
     assert not np.asarray(out.flags.gated).any()
 

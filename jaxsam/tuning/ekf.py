@@ -5,6 +5,15 @@ NLL ``sum_k 0.5 (nu' S^-1 nu + log det 2 pi S)`` is a smooth function of the noi
 parameters for fixed gating decisions, and reverse mode goes straight through the scan
 (no implicit differentiation needed: a filter has no inner optimisation).
 
+By default the NLL counts only the **sensor rows** (laser range with its eq. 22 pseudo
+row, IMU, gyro: ``FilterOutput.nll_sensors``, each step's innovation density marginalised
+to those rows); the rear-wheel and grid rows still update the state. Those rows re-read
+the filter's own ground map, which earlier ranges built, so they are not new data, and
+their noise is deliberately conservative (``FilterConfig.grid_correlation``). Counted as
+data they bias the fit: on 8 simulated corridor drives the all-rows NLL's optimum has the
+body noise 12% high and the gyro noise 36% low (the two trade off: the gyro innovation
+variance is mostly body noise), the sensor-rows optimum has all four within 5%.
+
 Only some of the filter's noise parameters have a simulated truth
 (:class:`jaxsam.simulation.vertical.SensorNoise`: ``range``, ``imu``, ``gyro``, ``body``);
 the others (model-error terms: grid, wheel, slope, ...) have none, so :func:`vertical_nll_loss`
@@ -39,15 +48,23 @@ def vertical_params(log_params: dict, fixed: VerticalNoise | None = None) -> Ver
     return fixed._replace(**{k: jnp.exp(v) for k, v in log_params.items()})
 
 
-def vertical_nll_loss(vehicle, prior=None, config=None, fixed: VerticalNoise | None = None):
+def vertical_nll_loss(vehicle, prior=None, config=None, fixed: VerticalNoise | None = None,
+                      rows: str = "sensors"):
     """``loss(log_params: dict name -> log sigma, inputs) -> NLL per step`` of the vertical EKF.
 
     ``inputs`` is one run's :class:`~jaxsam.vertical.FilterInputs` (a batch for
-    :func:`jaxsam.tuning.tune` has a leading axis on every leaf).
+    :func:`jaxsam.tuning.tune` has a leading axis on every leaf). ``rows``: ``"sensors"``
+    (default, ``FilterOutput.nll_sensors``, see the module doc) or ``"all"`` (``nll``).
+
+    Raises:
+        ValueError: ``rows`` is neither.
     """
+    if rows not in ("sensors", "all"):
+        raise ValueError(f"vertical_nll_loss: rows must be 'sensors' or 'all', got {rows!r}")
 
     def loss(log_params, inputs):
         out = vertical_filter(vertical_params(log_params, fixed), inputs, vehicle, prior, config)
-        return out.nll / inputs.dx.shape[0]
+        nll = out.nll_sensors if rows == "sensors" else out.nll
+        return nll / inputs.dx.shape[0]
 
     return loss

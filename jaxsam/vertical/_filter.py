@@ -285,8 +285,12 @@ class FilterOutput(NamedTuple):
         x_front: ``(T,)`` along-track front-wheel position (odometry, m).
         z_front: ``(T,)`` dead-reckoned absolute front-wheel height (m).
         ground_z: ``(T, n_lasers)`` absolute ground height at each hit (m).
-        nll: ``()`` innovation negative log-likelihood of the run.
+        nll: ``()`` innovation negative log-likelihood of the run (all used rows).
         nll_steps: ``(T,)`` its per-step terms.
+        nll_sensors: ``()`` the same restricted to the sensor rows (laser range and eq. 22
+            pseudo, IMU, gyro): the marginal of each step's innovation density over those
+            rows. The rear-wheel and grid rows re-read the filter's own map, built from
+            earlier ranges, so they are not new data; this is the likelihood to tune by.
         nis: ``(T, G)`` NIS per group on the final pass (0 where unused).
         nees: ``(T,)`` NEES against ``truth`` if given, else ``None``.
         flags: :class:`Flags`.
@@ -301,6 +305,7 @@ class FilterOutput(NamedTuple):
     ground_z: Array
     nll: Array
     nll_steps: Array
+    nll_sensors: Array
     nis: Array
     nees: Array | None
     flags: Flags
@@ -411,6 +416,7 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
     g1, g2 = cfg.gates
     gate = jnp.asarray(np.where(group_dof == 1, g1, g2))
     row_group = np.asarray(groups)
+    sensor_row = jnp.asarray(row_group < nl + 2)  # laser i, IMU, gyro (measurement_groups)
     first_row = np.asarray([r[0] for r in groups_rows])
     b = vehicle.wheel_dist
     sig_fb2 = cfg.slope_fallback ** 2
@@ -603,6 +609,15 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
         logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(cho[0])))
         maha = nu @ jax.scipy.linalg.cho_solve(cho, nu)
         nll_k = 0.5 * (maha + logdet + jnp.sum(mask) * jnp.log(2.0 * jnp.pi))
+        # the sensor rows' marginal (see FilterOutput.nll_sensors)
+        mask_s = mask & sensor_row
+        ms = mask_s[:, None] & mask_s[None, :]
+        cho_s = jax.scipy.linalg.cho_factor(jnp.where(ms, S2, 0.0)
+                                            + jnp.diag(jnp.where(mask_s, 0.0, 1.0)), lower=True)
+        nu_s = jnp.where(mask_s, nu_all, 0.0)
+        nll_s = 0.5 * (nu_s @ jax.scipy.linalg.cho_solve(cho_s, nu_s)
+                       + 2.0 * jnp.sum(jnp.log(jnp.diag(cho_s[0])))
+                       + jnp.sum(mask_s) * jnp.log(2.0 * jnp.pi))
 
         # ---- store the filtered ground states (near laser last, so it wins a shared cell)
         pbb = P_new[M.I_BIAS, M.I_BIAS]
@@ -630,7 +645,7 @@ def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
             wv = jnp.maximum(wv, 1e-14 * jnp.max(wv))
             nees = jnp.sum((U.T @ e) ** 2 / wv)
         out = dict(mean=x_new, var=jnp.diag(P_new), x_front=xf2, z_front=zf2, ground_z=ground_z,
-                   nll=nll_k, nis=gnis, nees=nees,
+                   nll=nll_k, nll_s=nll_s, nis=gnis, nees=nees,
                    used=used, invalid=~gvalid, gated=gated, skipped=gvalid & ~used,
                    irregular=irregular | reinit)
         if cfg.keep_covariance:
@@ -687,7 +702,8 @@ def vertical_filter(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,
     flags = Flags(out["used"], out["invalid"], out["gated"], out["skipped"], out["irregular"])
     return FilterOutput(mean=out["mean"], var=out["var"], cov=out.get("cov"),
                         x_front=out["x_front"], z_front=out["z_front"], ground_z=out["ground_z"],
-                        nll=jnp.sum(out["nll"]), nll_steps=out["nll"], nis=out["nis"],
+                        nll=jnp.sum(out["nll"]), nll_steps=out["nll"],
+                        nll_sensors=jnp.sum(out["nll_s"]), nis=out["nis"],
                         nees=out["nees"], flags=flags, grid=grid)
 
 

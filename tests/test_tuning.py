@@ -204,6 +204,11 @@ def test_linear_logdet_of_dense_system_matches_numpy(tiny):
     assert float(linear_logdet(cp.problem, system, ls)) == pytest.approx(np.linalg.slogdet(H)[1], rel=1e-10)
     with pytest.raises(TypeError, match="logdet"):
         linear_logdet(cp.problem, (system.H,), object())
+    # logdet_spd's custom reverse mode: d log det H / dH = H^-1
+    from jaxsam.tuning.losses import logdet_spd
+    Hj = jnp.asarray(np.asarray(system.H) + np.diag(~free * 1.0))
+    np.testing.assert_allclose(np.asarray(jax.grad(logdet_spd)(Hj)), np.linalg.inv(np.asarray(Hj)),
+                               rtol=1e-8, atol=1e-12 * np.abs(np.linalg.inv(np.asarray(Hj))).max())
 
 
 def test_tune_takes_descent_steps_and_validates(tiny):

@@ -72,7 +72,7 @@ def logdet_spd(H) -> jax.Array:
     """``log det H`` of a symmetric positive definite ``(n, n)`` matrix, by Cholesky.
 
     Reverse mode uses ``d log det H = tr(H^-1 dH)``: the cotangent of ``H`` is
-    ``H^-1 = L^-T L^-1`` from the forward's factor (one triangular solve and one GEMM),
+    ``H^-1`` from the forward's factor (two triangular solves against the identity),
     cheaper than differentiating through the Cholesky factorisation.
     """
     return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(H))))
@@ -84,8 +84,8 @@ def _logdet_fwd(H):
 
 
 def _logdet_bwd(L, g):
-    Linv = jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[-1]), lower=True)
-    return (g * (Linv.T @ Linv),)
+    # two triangular solves against the identity: half the time of L^-1 then L^-T L^-1 (GEMM)
+    return (g * jax.scipy.linalg.cho_solve((L, True), jnp.eye(L.shape[-1], dtype=L.dtype)),)
 
 
 logdet_spd.defvjp(_logdet_fwd, _logdet_bwd)
@@ -122,11 +122,11 @@ def laplace_terms(problem: Problem, optimum: Values, linear_solver=None) -> jax.
     problem's float leaves. ``linear_solver`` builds ``J^T J`` (default dense Cholesky).
     """
     ls = DenseCholesky() if linear_solver is None else linear_solver
-    system = ls.build(problem, linearize(problem, optimum))
+    logdet = linear_logdet(problem, ls.build(problem, linearize(problem, optimum)), ls)
     m = num_active_residuals(problem)
     n = jnp.sum(problem.free_mask())
     return (0.5 * cost(problem, optimum) - log_normaliser(problem)
-            + 0.5 * linear_logdet(problem, system, ls) + 0.5 * (m - n) * jnp.log(2.0 * jnp.pi))
+            + 0.5 * logdet + 0.5 * (m - n) * jnp.log(2.0 * jnp.pi))
 
 
 def laplace_nll(problem: Problem, values: Values, solver=None, **solve_kw) -> jax.Array:

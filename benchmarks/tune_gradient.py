@@ -44,7 +44,7 @@ def main():
     ls = DenseCholesky()
     plain = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, LevenbergMarquardt()))
     first = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, default_solver()))
-    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 30, 1e-7))
+    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 100, 1e-7))
     exact = jax.jit(lambda p, v: jax.scipy.linalg.cho_factor(_masked(prob(p).problem, *exact_hessian(prob(p).problem, v))[0])[0])
 
     def logdet(p, v):

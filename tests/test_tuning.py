@@ -159,6 +159,23 @@ def test_no_nan_at_zero_turn_rate_and_at_the_optimum(tiny, both):
     np.testing.assert_allclose(_flat(jac_opt), _flat(jac_init), rtol=1e-7)
 
 
+def test_unconverged_solve_flags_status_and_gives_a_finite_gradient(tiny):
+    # a run whose Newton stage runs out of steps (H may be indefinite there): status says so,
+    # and the gradient is an approximation from the damped factor, never NaN (a NaN would
+    # stop the optimiser of a whole batch)
+    layout, _, run0, _ = tiny
+    from jaxsam.horizontal.solver import LevenbergMarquardt
+    p = _off(TINY, (3, 1 / 3, 3, 1 / 3, 3))
+
+    def loss(q):
+        cp = joint_problem(TINY, layout, run0, noise_from_log(q))
+        sol = implicit_solve(cp.problem, cp.init, LevenbergMarquardt(max_iters=1), newton_max_steps=1)
+        return laplace_terms(cp.problem, sol.values), sol.status
+
+    (val, status), g = jax.jit(jax.value_and_grad(loss, has_aux=True))(p)
+    assert int(status) != 0 and np.isfinite(float(val)) and np.all(np.isfinite(_flat(g)))
+
+
 def test_vmap_of_gradient_equals_loop(tiny, both):
     layout, data, run0, p = tiny
     vj, init = both

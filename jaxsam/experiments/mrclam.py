@@ -525,9 +525,9 @@ def ekf_slam_montecarlo(meas: TeamMeasurements, robot: int, noise: NoiseParams, 
 
     Epochs are the robot's keyframes; increments and their body-frame covariance come from
     the same equivalent controls and noise as the smoothers (eq. 4-7), observations are the
-    keyframe-compensated ones with eq. 11 covariances. That EKF initialises a landmark from
-    every slot flagged as a first sighting, so only the first row of a landmark in the epoch
-    of its first sighting is kept (the other rows of that epoch are dropped). ``pad = (T, V)``
+    keyframe-compensated ones with eq. 11 covariances. The first row of each landmark is
+    flagged as its first sighting; other rows of that epoch are updates after it
+    (:func:`jaxsam.montecarlo.ekf.repeat_slots`), so no row is dropped. ``pad = (T, V)``
     pads epochs (zero motion) and slots so that robots share one compile.
     Returns ``(keyframe poses (T, 3), landmarks (M, 2) NaN where unseen)``.
     """
@@ -544,8 +544,6 @@ def ekf_slam_montecarlo(meas: TeamMeasurements, robot: int, noise: NoiseParams, 
     _, first_row = np.unique(lm, return_index=True)
     is_first = np.zeros(rows.size, bool)
     is_first[first_row] = True
-    keep = is_first | (ep != first_ep[lm])
-    rows, ep, lm, is_first = rows[keep], ep[keep], lm[keep], is_first[keep]
     counts = np.bincount(ep, minlength=T)
     V = max(1, int(counts.max()))
     Tp, Vp = (T, V) if pad is None else pad

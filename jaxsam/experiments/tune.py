@@ -10,9 +10,11 @@
    of the same problem, at the initial and at the true sigmas
    (``grad_time_over_solve_time`` is the larger ratio). The expected standard error of each
    fitted ``log sigma`` (inverse observed information of the batch NLL) is reported.
-3. Loss (c), the vertical EKF's innovation NLL (:mod:`jaxsam.vertical`) on simulated
-   drives over the corridor: the filter's sigmas that have a simulated truth (``range``,
-   ``imu``, ``gyro``, ``body``) start 3x off; the rest stay at their defaults.
+3. Loss (c), the vertical EKF's innovation NLL (:mod:`jaxsam.vertical`) over its sensor
+   rows (laser, IMU, gyro; the grid and rear-wheel rows re-read the filter's own map and
+   are not data, see :mod:`jaxsam.tuning.ekf`) on simulated drives over the corridor: the
+   filter's sigmas that have a simulated truth (``range``, ``imu``, ``gyro``, ``body``)
+   start 3x off; the rest stay at their defaults.
 
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """
@@ -170,7 +172,7 @@ def run_sam(args, log):
 
     plain = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, LevenbergMarquardt()))
     first = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, default_solver()))
-    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 30, 1e-7))
+    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 100, 1e-7))
     f_loss = jax.jit(lambda p: loss_b(p, run0))
     vg_loss = jax.jit(jax.value_and_grad(lambda p: loss_b(p, run0)))
     timing = {}
@@ -195,10 +197,23 @@ def run_sam(args, log):
             f"gradient / plain solve {t['grad_over_plain_solve']:.2f} wall, {t['grad_over_plain_solve_cpu']:.2f} CPU")
     ratio = max(t["grad_over_plain_solve"] for t in timing.values())
 
+    # runs whose implicit solve (LM first stage + Newton) does not converge get an approximate
+    # gradient (status != 0): count them at the start and at the fit
+    def n_unconverged(p):
+        def status(run):
+            cp = joint_problem(sc, layout, run, noise_from_log(p))
+            return implicit_solve(cp.problem, cp.init).status
+        return int(jnp.sum(jax.jit(jax.vmap(status))(data) != 0))
+
+    unconverged = {"initial": n_unconverged(p0)}
+
     # --- the fit
     log(f"tune: fitting loss (b) on {args.runs} runs of {args.num_steps} steps, start {SAM_FACTORS} x true")
     res = tune(loss_b, p0, data, max_steps=args.max_steps, print_fn=log, names=SIGMA_NAMES)
     fitted = noise_from_log(res.params)
+    unconverged["fitted"] = n_unconverged(res.params)
+    log(f"tune: runs whose implicit solve did not converge: {unconverged['initial']} of {args.runs} "
+        f"at the start, {unconverged['fitted']} at the fit")
     rel = np.abs(_flat(fitted) / _flat(true) - 1.0)
     hist = np.exp(np.stack([_flat(h) for h in res.history])) / _flat(true)[None]
     log(f"tune: fitted / true = {np.array2string(_flat(fitted) / _flat(true), precision=4)}; "
@@ -220,6 +235,7 @@ def run_sam(args, log):
         "expected_standard_error": dict(zip(SIGMA_NAMES, se.tolist())),
         "max_error_over_standard_error": float(np.max(rel / se)),
         "grad_checks": checks, "grad_vs_unrolled_max_rel_error": unrolled_err,
+        "unconverged_runs": unconverged,
         "timing": timing, "grad_time_over_solve_time": ratio,
         "num_runs": args.runs, "num_poses_per_vehicle": args.num_steps,
         "residuals_per_run": m_run,

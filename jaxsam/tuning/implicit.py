@@ -310,6 +310,9 @@ def _implicit_bwd(residuals, grad_obj, perturbed, vjp_arg, solver, opts):
             return jax.scipy.linalg.cho_factor(H, lower=True)[0]
 
         L = jax.lax.cond(und, lambda _: fac, fresh, None)
+        # not converged (status != 0; H may be indefinite there): the last accepted damped
+        # factor, positive definite, gives a finite approximate gradient instead of NaN
+        L = jnp.where(jnp.all(jnp.isfinite(L)), L, fac)
         lam = jax.scipy.linalg.cho_solve((L, True), free * b) * free
         H_lam = hessian_vector_product(problem, values, lam)
     else:
@@ -339,7 +342,7 @@ def first_stage_solver():
 
 
 def implicit_solve(problem: Problem, values: Values, solver=None, *, hessian: str = "auto",
-                   newton_max_steps: int = 30, newton_step_tol: float = 1e-7,
+                   newton_max_steps: int = 100, newton_step_tol: float = 1e-7,
                    polish_steps: int = 2, cg_rtol: float = 1e-13,
                    cg_max_iters: int = 50) -> ImplicitSolution:
     """Solve ``problem`` from ``values``; reverse-differentiable by the implicit function theorem.

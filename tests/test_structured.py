@@ -119,8 +119,10 @@ def test_loop_closure_pose_graph_matches_dense():
     ls = ChainSchur(p)
     st = chain_structure(p)
     assert st.border_poses.size >= 3     # one end of each non-consecutive closure
-    sd = solve(p, v)
-    ss = solve(p, v, LevenbergMarquardt(linear_solver=ls))
+    # tolerances well past the defaults: at rtol 1e-10 the two stop at points 1e-8 apart
+    # (rounding differs between machines), which is within that tolerance, not a bug
+    sd = solve(p, v, LevenbergMarquardt(rtol=1e-15, atol=1e-15))
+    ss = solve(p, v, LevenbergMarquardt(rtol=1e-15, atol=1e-15, linear_solver=ls))
     assert float(sd.cost) < 0.1 * float(cost(p, v))
     assert abs(float(ss.cost) - float(sd.cost)) <= 1e-8 * float(sd.cost)
     np.testing.assert_allclose(ss.values.poses, sd.values.poses, atol=1e-8)

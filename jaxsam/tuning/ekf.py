@@ -10,9 +10,9 @@ row, IMU, gyro: ``FilterOutput.nll_sensors``, each step's innovation density mar
 to those rows); the rear-wheel and grid rows still update the state. Those rows re-read
 the filter's own ground map, which earlier ranges built, so they are not new data, and
 their noise is deliberately conservative (``FilterConfig.grid_correlation``). Counted as
-data they bias the fit: on 8 simulated corridor drives the all-rows NLL's optimum has the
-body noise 12% high and the gyro noise 36% low (the two trade off: the gyro innovation
-variance is mostly body noise), the sensor-rows optimum has all four within 5%.
+data they bias the fit: on 8 simulated corridor drives, fitting from 3x off, the all-rows
+NLL puts the body noise 13% high and the gyro noise 51% low (the two trade off: the gyro
+innovation variance is mostly body noise); the sensor-rows NLL puts all four within 5%.
 
 Only some of the filter's noise parameters have a simulated truth
 (:class:`jaxsam.simulation.vertical.SensorNoise`: ``range``, ``imu``, ``gyro``, ``body``);

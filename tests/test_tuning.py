@@ -279,22 +279,16 @@ def test_ekf_innovation_nll_gradient_matches_fd():
 @pytest.mark.slow
 def test_ekf_loss_recovers_sigmas_from_3x_off():
     # issue 7 target: loss (c) recovers every sigma with a simulated truth within 15%
-    from jaxsam import vertical as V
-    from jaxsam.simulation import terrain as tr
-    from jaxsam.simulation.vertical import DriveConfig, SensorNoise, simulate_drive
-    from jaxsam.tuning import tune, vertical_nll_loss
+    from jaxsam.experiments.tune import ekf_setup
+    from jaxsam.tuning import tune
 
-    vehicle, terrain, drive, noise = V.Vehicle(), tr.corridor(), DriveConfig(duration=30.0), SensorNoise()
-    sim = jax.jit(jax.vmap(lambda k: simulate_drive(k, terrain, vehicle, drive, noise)[1]))
-    inputs = sim(jax.random.split(jax.random.PRNGKey(7), 8))
-    prior = V.default_prior(vehicle, z_front=float(tr.height_at(terrain, jnp.zeros(2))))
-    loss = vertical_nll_loss(vehicle, prior, V.config_for(jax.tree.map(lambda x: x[0], inputs), vehicle, prior))
-    factors = {"range": 3.0, "imu": 1 / 3, "gyro": 3.0, "body": 1 / 3}
-    p0 = {k: jnp.log(jnp.asarray(getattr(noise, k) * f)) for k, f in factors.items()}
+    inputs, loss, true, init = ekf_setup(8, 30.0)
+    p0 = {k: jnp.log(jnp.asarray(v)) for k, v in init.items()}
     res = tune(loss, p0, inputs, max_steps=60, verbose=False)
-    ratio = {k: float(jnp.exp(res.params[k])) / getattr(noise, k) for k in factors}
+    ratio = {k: float(jnp.exp(res.params[k])) / true[k] for k in true}
     assert res.converged, ratio
     assert all(abs(r - 1.0) < 0.15 for r in ratio.values()), ratio
+
 
 @pytest.mark.slow
 def test_full_size_gradients_match_fd_dense_and_pcg():

@@ -199,11 +199,14 @@ def run_sam(args, log):
 
     # runs whose implicit solve (LM first stage + Newton) does not converge get an approximate
     # gradient (status != 0): count them at the start and at the fit
+    def status(p, run):
+        cp = joint_problem(sc, layout, run, noise_from_log(p))
+        return implicit_solve(cp.problem, cp.init).status
+
+    statuses = jax.jit(jax.vmap(status, in_axes=(None, 0)))  # one compile for both calls
+
     def n_unconverged(p):
-        def status(run):
-            cp = joint_problem(sc, layout, run, noise_from_log(p))
-            return implicit_solve(cp.problem, cp.init).status
-        return int(jnp.sum(jax.jit(jax.vmap(status))(data) != 0))
+        return int(jnp.sum(statuses(p, data) != 0))
 
     unconverged = {"initial": n_unconverged(p0)}
 
@@ -242,22 +245,24 @@ def run_sam(args, log):
     }, hist
 
 
-def run_ekf(args, log):
+def ekf_setup(num_runs: int, duration: float, seed: int = 0):
+    """Loss (c)'s fit problem: ``(inputs, loss, true, init)`` for ``num_runs`` simulated
+    corridor drives of ``duration`` s, the sensor-row NLL, the true sigmas of the fields with
+    a simulated truth and the 3x-off start (x3 / x1/3 alternately)."""
     import jax
     import jax.numpy as jnp
 
     from .. import vertical as V
     from ..simulation import terrain as tr
     from ..simulation.vertical import DriveConfig, SensorNoise, simulate_drive
-    from ..tuning import tune
     from ..tuning.ekf import VERTICAL_TRUE_FIELDS, vertical_nll_loss
 
     vehicle = V.Vehicle()
     terrain = tr.corridor()
-    drive = DriveConfig(duration=args.ekf_duration)
+    drive = DriveConfig(duration=duration)
     noise = SensorNoise()
     sim = jax.jit(jax.vmap(lambda k: simulate_drive(k, terrain, vehicle, drive, noise)[1]))
-    inputs = sim(jax.random.split(jax.random.PRNGKey(args.seed + 7), args.ekf_runs))
+    inputs = sim(jax.random.split(jax.random.PRNGKey(seed + 7), num_runs))
     prior = V.default_prior(vehicle, x_front=drive.x_start,
                             z_front=float(tr.height_at(terrain, jnp.array([drive.x_start, drive.y]))))
     cfg = V.config_for(jax.tree.map(lambda x: x[0], inputs), vehicle, prior)
@@ -265,6 +270,18 @@ def run_ekf(args, log):
     true = {k: float(getattr(noise, k)) for k in VERTICAL_TRUE_FIELDS}
     factors = dict(zip(VERTICAL_TRUE_FIELDS, (3.0, 1.0 / 3.0, 3.0, 1.0 / 3.0)))
     init = {k: true[k] * factors[k] for k in VERTICAL_TRUE_FIELDS}
+    return inputs, loss, true, init
+
+
+def run_ekf(args, log):
+    import jax
+    import jax.numpy as jnp
+
+    from .. import vertical as V
+    from ..tuning import tune
+    from ..tuning.ekf import VERTICAL_TRUE_FIELDS
+
+    inputs, loss, true, init = ekf_setup(args.ekf_runs, args.ekf_duration, args.seed)
     p0 = {k: jnp.log(jnp.asarray(v)) for k, v in init.items()}
     run0 = jax.tree.map(lambda x: x[0], inputs)
     f = jax.jit(lambda p: loss(p, run0))

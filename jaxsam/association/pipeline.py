@@ -33,6 +33,7 @@ from ..horizontal.csam import NoiseParams, dead_reckoning
 from ..horizontal.linear import DenseCholesky, linearize
 from ..horizontal.observation import cartesian_observation, observation_covariance
 from ..horizontal.problem import Values, make_problem
+from ..horizontal.variables import Point2, Pose2
 from ..horizontal.solver import LevenbergMarquardt, solve
 from . import rendezvous as rdv
 from .consistency import maximum_clique
@@ -99,14 +100,12 @@ def _cov_block(problem, values, cols):
     return ls.covariance_columns(problem, system, cols)[cols]
 
 
-def _pose_cols(ids):
-    ids = np.asarray(ids, int)
-    return (3 * ids[:, None] + np.arange(3)[None]).reshape(-1)
+def _pose_cols(problem, ids):
+    return problem.layout.columns(Pose2, np.asarray(ids, int), np).reshape(-1)
 
 
-def _point_cols(num_poses, ids):
-    ids = np.asarray(ids, int)
-    return (3 * num_poses + 2 * ids[:, None] + np.arange(2)[None]).reshape(-1)
+def _point_cols(problem, ids):
+    return problem.layout.columns(Point2, np.asarray(ids, int), np).reshape(-1)
 
 
 def _np(x):
@@ -165,7 +164,7 @@ def submap_from_assignment(cfg, data, v, assign, max_slots=48, robust=Huber(2.0)
 
 
 def _finish(p, vals, assign, in_use, T):
-    C = _np(_cov_block(p, vals, jnp.asarray(_pose_cols(np.arange(T)))))
+    C = _np(_cov_block(p, vals, jnp.asarray(_pose_cols(p, np.arange(T)))))
     full = C.reshape(T, 3, T, 3).transpose(0, 2, 1, 3)
     covs = full[np.arange(T), np.arange(T)]
     return SubMap(vals, assign, in_use, covs, full)
@@ -209,11 +208,10 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
     at = [np.nonzero(vd.valid & (vd.pose == t))[0] for t in range(T)]
     values = Values(dead_reckoning(data.base.controls[v], cfg.base.dt), jnp.zeros((max_slots, 2)))
     assoc = jcbb if method == "jcbb" else nearest_neighbour
-    slot_cols = _point_cols(T, np.arange(max_slots))
     for t0 in range(0, T, window):
         p, values = _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust)
         win = np.minimum(np.arange(t0, t0 + window), T - 1)
-        cols = np.concatenate([_pose_cols(win), slot_cols])
+        cols = np.concatenate([_pose_cols(p, win), _point_cols(p, np.arange(max_slots))])
         C = _np(_cov_block(p, values, jnp.asarray(cols))).copy()
         poses = _np(values.poses)
         pts = _np(values.points).copy()
@@ -278,7 +276,7 @@ def build_submap(cfg, data, v: int, *, method: str = "jcbb", window: int = 5, pr
     p, values = _solve_submap(cfg, data, v, vd, noise, assign, in_use, values, robust)
     if merge_duplicates:
         for _ in range(3):
-            pc = _point_cols(T, np.arange(max_slots))
+            pc = _point_cols(p, np.arange(max_slots))
             Cl = _np(_cov_block(p, values, jnp.asarray(pc)))
             pairs = duplicate_pairs(_np(values.points), Cl, in_use, _coseen(assign, vd.pose, vd.valid, max_slots),
                                     prob)
@@ -384,8 +382,8 @@ def _candidate_cov_and_gate(cfg, data, problem, values, noise, prob):
     t = np.clip(_np(data.cand_time).astype(int), 0, T - 1)
     ids = np.stack([o * T + t, 2 * T + o, (1 - o) * T + t, 2 * T + 1 - o], 1)  # (Nc, 4)
     # all pose columns: a static shape, one compile
-    C = _np(_cov_block(problem, values, jnp.asarray(_pose_cols(np.arange(2 * T + 2)))))
-    blk = np.stack([C[np.ix_(_pose_cols(i4), _pose_cols(i4))] for i4 in ids])
+    C = _np(_cov_block(problem, values, jnp.asarray(_pose_cols(problem, np.arange(2 * T + 2)))))
+    blk = np.stack([C[np.ix_(_pose_cols(problem, i4), _pose_cols(problem, i4))] for i4 in ids])
     x4 = _np(values.poses)[ids]
     d2 = _np(rdv.rendezvous_innovations(x4, blk, _np(data.cand_range), _np(data.cand_bearing),
                                         noise.sigma_r, noise.sigma_beta))
@@ -400,7 +398,7 @@ def _cross_associate(cfg, problem, values, subs, method, prob):
     merge = -np.ones(Ms, int)
     if P_ids.size == 0 or Q_ids.size == 0:
         return merge
-    allc = _point_cols(2 * T + 2, np.arange(2 * Ms))
+    allc = _point_cols(problem, np.arange(2 * Ms))
     C = _np(_cov_block(problem, values, jnp.asarray(allc)))
     order = np.concatenate([Ms + Q_ids, P_ids])
     sel = (2 * order[:, None] + np.arange(2)[None]).reshape(-1)

@@ -120,12 +120,12 @@ def run_sam(args, log):
     import jax.numpy as jnp
 
     from ..horizontal.csam import NoiseParams, joint_problem
-    from ..horizontal.solver import LevenbergMarquardt, _solve
+    from ..horizontal.adjoint import newton_solver
+    from ..horizontal.solver import LevenbergMarquardt, damped_loop, solve
     from ..simulation.two_vehicles import Scenario, make_layout, simulate
     from ..tuning import (batch_loss, csam_laplace_loss, csam_supervised_loss, default_solver,
                           implicit_solve, log_noise, noise_from_log, trajectory_error, tune,
                           unrolled_gauss_newton)
-    from ..tuning.implicit import _newton
 
     sc = Scenario(num_steps=args.num_steps, num_landmarks=args.num_landmarks, slip_vehicle=-1,
                   seed=args.seed)
@@ -170,16 +170,16 @@ def run_sam(args, log):
     def prob(p):
         return joint_problem(sc, layout, run0, noise_from_log(p))
 
-    plain = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, LevenbergMarquardt()))
-    first = jax.jit(lambda p: _solve(prob(p).problem, prob(p).init, default_solver()))
-    newton = jax.jit(lambda p, v: _newton(prob(p).problem, v, 100, 1e-7))
+    plain = jax.jit(lambda p: solve(prob(p).problem, prob(p).init, LevenbergMarquardt(linear_solver=DenseCholesky()), adjoint=None))
+    first = jax.jit(lambda p: solve(prob(p).problem, prob(p).init, default_solver(), adjoint=None))
+    newton = jax.jit(lambda p, v: damped_loop(prob(p).problem, v, newton_solver(100, 1e-7))[0].iterations)
     f_loss = jax.jit(lambda p: loss_b(p, run0))
     vg_loss = jax.jit(jax.value_and_grad(lambda p: loss_b(p, run0)))
     timing = {}
     for where, p in (("initial", p0), ("true", log_noise(true))):
         s_plain = plain(p)
         s_first = first(p)
-        n_newton = newton(p, s_first.values)[1]
+        n_newton = newton(p, s_first.values)
         t = {"plain_solve_iterations": int(s_plain.iterations), "plain_solve_status": int(s_plain.status),
              "first_stage_iterations": int(s_first.iterations), "newton_steps": int(n_newton)}
         for key, fn in (("plain_solve", lambda: plain(p).values), ("first_stage", lambda: first(p).values),

@@ -1,11 +1,25 @@
-"""Factor groups: all factors of one kind, batched, as one pytree.
+"""Factors: declared once by decorating a residual, grouped by kind, batched as one pytree.
 
-A factor's *error* is written for one factor and vmapped over its group; the whitened
-residual is ``weight * W e`` with ``W`` the upper-triangular square-root information
-(``W^T W = Sigma^-1``). The stacked whitened residuals of all groups make ``r(theta)`` of
-paper eq. 1-3, with unit covariance.
+A factor kind is an *error function* written for one factor, ``e = fn(x_1, ..., x_s, z)``
+(one argument per variable slot, then the factor's measurement ``z``), zero at a perfect
+fit, declared with :func:`factor`, which names the slots' variable types and the error
+dimension::
 
-Kinds (the error functions are module-level, so a group's kind is static and hashable):
+    @factor(Pose2, dim=2, name="gps")
+    def gps(x, z):                     # x: (3,) pose, z: (2,) measured position (m)
+        return x[:2] - z
+
+    g = gps([0, 5], measurement=z, sigmas=[0.5, 0.5])   # a FactorGroup of two factors
+
+All factors of one kind form a :class:`FactorGroup`; the error is vmapped over the group
+and its Jacobians are one vmapped ``jacfwd`` (in each slot's tangent, through the variable
+type's retraction). The whitened residual is ``weight * W e`` with ``W`` the
+upper-triangular square-root information (``W^T W = Sigma^-1``). The stacked whitened
+residuals of all groups make ``r(theta)`` of paper eq. 1-3, with unit covariance. A new kind
+works with every linear solver, ``vmap`` batches, marginals, gradients and robust kernels
+with no other edit.
+
+Built-in kinds (declared the same way, below):
 
 ==================  =========================  ====  ==========================================
 kind                variables (slots)          dim   error ``e`` (zero at a perfect fit)
@@ -34,6 +48,7 @@ one structure with different active sets (data up to time k) share one compile.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import equinox as eqx
@@ -45,64 +60,175 @@ from ..geometry import between
 from . import observation as obs
 from .motion import motion_edge
 from .noise import sqrt_information_from_covariance, sqrt_information_from_information
+from .variables import Point2, Pose2, VariableType, as_values
 
 __all__ = [
-    "FactorGroup", "between_factors", "prior_factors", "motion_factors", "point_factors",
-    "range_bearing_factors", "anchored_range_bearing_factors", "rendezvous_factors",
-    "point_prior_factors", "POSE", "POINT",
+    "FactorKind", "factor", "factor_kind", "FactorGroup", "between_factors", "prior_factors",
+    "motion_factors", "point_factors", "range_bearing_factors", "anchored_range_bearing_factors",
+    "rendezvous_factors", "point_prior_factors", "POSE", "POINT",
 ]
 
-POSE = "pose"
-POINT = "point"
+POSE = Pose2.name
+POINT = Point2.name
 
 
-# --- error functions: one factor each -------------------------------------------------
+# --- declaring a factor kind ---------------------------------------------------------
 
-def _se2_error(z, x):
-    """``t2v(z^-1 x)`` with the angle wrapped."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class FactorKind:
+    """A declared factor kind (see :func:`factor`); calling it builds a :class:`FactorGroup`.
+
+    Attributes:
+        name: unique name (a group's ``kind``).
+        fn: the error ``fn(*slot_values, z) -> (dim,)``.
+        variables: the slots' variable types.
+        dim: error dimension.
+        g2o: the g2o tag this kind is written as (``None``: not expressible in g2o).
+    """
+
+    name: str
+    fn: Callable
+    variables: tuple
+    dim: int
+    g2o: str | None = None
+
+    @property
+    def slots(self) -> tuple[str, ...]:
+        return tuple(t.name for t in self.variables)
+
+    @property
+    def arity(self) -> int:
+        return len(self.variables)
+
+    def error(self, *args):
+        """``fn(*args)`` as a ``(dim,)`` vector (a scalar error of a ``dim=1`` kind is fine)."""
+        e = jnp.reshape(self.fn(*args), (-1,))
+        if e.shape != (self.dim,):
+            raise ValueError(f"factor kind {self.name!r}: the error has {e.shape[0]} entries, "
+                             f"declared dim={self.dim}")
+        return e
+
+    def __call__(self, *indices, measurement=None, sqrt_info=None, information=None, covariance=None,
+                 sigmas=None, weight=None, robust=None) -> "FactorGroup":
+        """``k`` factors of this kind: ``indices`` one ``(k,)`` int array per slot (ids of that
+        slot's variable type), ``measurement`` ``(k, ...)`` (``None``: no measurement), and
+        the noise as one of ``sqrt_info`` / ``information`` / ``covariance`` ``(k, d, d)`` or
+        ``(d, d)``, or ``sigmas`` ``(d,)`` / ``(k, d)`` standard deviations (default: unit)."""
+        name = f"{self.name} factors"
+        if len(indices) != self.arity:
+            raise ValueError(f"{name}: expected {self.arity} index arrays ({', '.join(self.slots)}), "
+                             f"got {len(indices)}")
+        first = indices[0] if indices else ()
+        k = int(np.shape(first)[0]) if np.ndim(first) else 0
+        if measurement is None:
+            z = jnp.zeros((k, 0))
+        else:
+            z = jnp.asarray(measurement, dtype=jnp.float64) if _is_concrete(measurement) else measurement
+            if z.ndim == 1:
+                z = z[:, None]
+            z = _check_array(f"{name} measurement", z, tuple(z.shape[1:]))
+            k = z.shape[0]
+        idx = tuple(_as_index(f"{name} {s}", i, k) for s, i in zip(self.slots, indices))
+        if sigmas is not None:
+            if any(v is not None for v in (sqrt_info, information, covariance)):
+                raise ValueError(f"{name}: give only one of sigmas, sqrt_info, information, covariance")
+            _check_positive(f"{name} sigmas", sigmas)
+            s = jnp.broadcast_to(jnp.asarray(sigmas, dtype=jnp.float64), (k, self.dim))
+            W = jax.vmap(jnp.diag)(1.0 / s)
+        else:
+            W = _sqrt_info(name, k, self.dim, sqrt_info, information, covariance)
+        return _group(self, name, idx, z, W, weight, robust)
+
+
+KINDS: dict[str, FactorKind] = {}
+
+
+def factor(*variables, dim: int, name: str | None = None, g2o: str | None = None):
+    """Decorator declaring a factor kind from its error function (see the module docstring).
+
+    Args:
+        variables: the variable type of each slot (:class:`~jaxsam.horizontal.variables.Pose2`,
+            ``Point2``, a :class:`~jaxsam.horizontal.variables.Vector` subclass, ...).
+        dim: the error dimension.
+        name: the kind's name (default: the function's name); declaring a name again
+            replaces the registry entry (groups built before keep their own kind).
+        g2o: the g2o tag, if the kind can be written to a g2o file.
+
+    Returns:
+        the :class:`FactorKind`, callable as ``kind(*indices, measurement=..., sigmas=...)``.
+    """
+    for t in variables:
+        if not (isinstance(t, type) and issubclass(t, VariableType)):
+            raise TypeError(f"factor: slot types must be variable types (Pose2, Point2, a Vector "
+                            f"subclass), got {t!r}")
+    if not variables:
+        raise TypeError("factor: a factor needs at least one variable slot")
+    if not isinstance(dim, int) or dim < 1:
+        raise TypeError(f"factor: dim must be an int >= 1, got {dim!r}")
+
+    def deco(fn):
+        kind = FactorKind(name or fn.__name__, fn, tuple(variables), int(dim), g2o)
+        KINDS[kind.name] = kind
+        return kind
+
+    return deco
+
+
+def factor_kind(kind) -> FactorKind:
+    """The :class:`FactorKind` of ``kind`` (a kind or a registered name)."""
+    if isinstance(kind, FactorKind):
+        return kind
+    try:
+        return KINDS[kind]
+    except (KeyError, TypeError):
+        raise ValueError(f"unknown factor kind {kind!r}: declare it with @jaxsam.horizontal.factor "
+                         f"(registered: {', '.join(sorted(KINDS))})") from None
+
+
+# --- the built-in kinds ----------------------------------------------------------------
+
+@factor(Pose2, Pose2, dim=3, name="between", g2o="EDGE_SE2")
+def between_error(xi, xj, z):
+    """g2o EDGE_SE2: ``t2v(z^-1 (x_i^-1 x_j))``, angle wrapped."""
+    return between(z, between(xi, xj))
+
+
+@factor(Pose2, dim=3, name="prior", g2o="EDGE_PRIOR_SE2")
+def prior_error(x, z):
+    """g2o EDGE_PRIOR_SE2: ``t2v(z^-1 x)``."""
     return between(z, x)
 
 
-def between_error(xi, xj, z):
-    return _se2_error(z, between(xi, xj))
-
-
-def prior_error(x, z):
-    return _se2_error(z, x)
-
-
+@factor(Pose2, Point2, dim=2, name="point", g2o="EDGE_SE2_XY")
 def point_error(x, l, z):
+    """Eq. 13: ``h(x, l) - z``, the point in the pose's frame."""
     return obs.observe_point(x, l) - z
 
 
+@factor(Pose2, Pose2, Point2, dim=2, name="anchored_point")
 def anchored_point_error(x, a, l, z):
+    """Eq. 13 through the pose's anchor ``a``, point in the common frame."""
     return obs.observe_anchored_point(x, a, l) - z
 
 
+@factor(Pose2, Pose2, Pose2, Pose2, dim=2, name="rendezvous")
 def rendezvous_error(xa, aa, xb, ab, z):
+    """Rendezvous: vehicle b's centre seen from vehicle a (eq. 13)."""
     return obs.observe_rendezvous(xa, aa, xb, ab) - z
 
 
+@factor(Point2, dim=2, name="point_prior")
 def point_prior_error(l, z):
+    """``l - z``."""
     return l - z
-
-
-KINDS: dict[str, tuple[Callable, tuple[str, ...], int]] = {
-    "between": (between_error, (POSE, POSE), 3),
-    "prior": (prior_error, (POSE,), 3),
-    "point": (point_error, (POSE, POINT), 2),
-    "anchored_point": (anchored_point_error, (POSE, POSE, POINT), 2),
-    "rendezvous": (rendezvous_error, (POSE, POSE, POSE, POSE), 2),
-    "point_prior": (point_prior_error, (POINT,), 2),
-}
 
 
 class FactorGroup(eqx.Module):
     """All factors of one kind.
 
     Attributes:
-        kind: one of ``KINDS`` (static).
-        indices: one int array ``(k,)`` per slot, indices into the poses or points.
+        kind: the kind's name (static); ``spec`` is its :class:`FactorKind`.
+        indices: one int array ``(k,)`` per slot, ids into that slot's variable type.
         measurement: ``(k, m)`` measurements ``z``.
         sqrt_info: ``(k, d, d)`` upper-triangular square-root information ``W``.
         weight: ``(k,)`` factor weights (1 active, 0 masked).
@@ -112,50 +238,74 @@ class FactorGroup(eqx.Module):
     """
 
     kind: str = eqx.field(static=True)
+    spec: FactorKind = eqx.field(static=True)
     indices: tuple
     measurement: jax.Array
     sqrt_info: jax.Array
     weight: jax.Array
     robust: object = None
 
+    def __init__(self, kind, indices, measurement, sqrt_info, weight, robust=None):
+        spec = factor_kind(kind)
+        self.kind, self.spec = spec.name, spec
+        self.indices = tuple(indices)
+        self.measurement, self.sqrt_info, self.weight, self.robust = measurement, sqrt_info, weight, robust
+
     @property
     def slots(self) -> tuple[str, ...]:
-        return KINDS[self.kind][1]
+        return self.spec.slots
+
+    @property
+    def variable_types(self) -> tuple:
+        return self.spec.variables
 
     @property
     def dim(self) -> int:
-        return KINDS[self.kind][2]
+        return self.spec.dim
 
     @property
     def size(self) -> int:
-        return self.measurement.shape[-2]
+        return self.weight.shape[-1]
 
-    def errors(self, poses, points):
-        """Unwhitened errors ``(k, d)`` at the given variables."""
-        fn = KINDS[self.kind][0]
-        args = [(poses if s == POSE else points)[idx] for s, idx in zip(self.slots, self.indices)]
-        return jax.vmap(fn)(*args, self.measurement)
+    @property
+    def is_prior(self) -> bool:
+        """A factor on a single variable (counts as a prior for the gauge)."""
+        return self.spec.arity == 1
 
-    def whitened(self, poses, points):
-        """Whitened residuals ``(k, d)``: ``weight * W e``."""
-        e = self.errors(poses, points)
+    def _args(self, values):
+        return [values[t][idx] for t, idx in zip(self.variable_types, self.indices)]
+
+    def errors(self, values, points=None):
+        """Unwhitened errors ``(k, d)`` at ``values`` (:class:`~jaxsam.horizontal.problem.Values`;
+        ``errors(poses, points)`` also works)."""
+        values = as_values(values, points)
+        return jax.vmap(self.spec.error)(*self._args(values), self.measurement)
+
+    def whitened(self, values, points=None):
+        """Whitened residuals ``(k, d)``: ``weight * W e`` (robust-scaled)."""
+        e = self.errors(values, points)
         r = jnp.einsum("kij,kj->ki", self.sqrt_info, e)
         if self.robust is not None:
             r = self.robust.scale(jnp.sum(r * r, axis=-1))[:, None] * r
         return self.weight[:, None] * r
 
-    def linearize(self, poses, points):
-        """Whitened residuals ``(k, d)`` and Jacobian blocks, one ``(k, d, dim(slot))`` per slot."""
-        fn = KINDS[self.kind][0]
-        args = [(poses if s == POSE else points)[idx] for s, idx in zip(self.slots, self.indices)]
-        nslot = len(args)
+    def linearize(self, values, points=None):
+        """Whitened residuals ``(k, d)`` and Jacobian blocks, one ``(k, d, dim(slot))`` per slot,
+        with respect to each slot's tangent at zero (through its retraction)."""
+        values = as_values(values, points)
+        types, fn = self.variable_types, self.spec.error
+        nslot = len(types)
 
         def one(*a):
-            e = fn(*a)
-            jacs = jax.jacfwd(fn, argnums=tuple(range(nslot)))(*a)
-            return e, jacs
+            xs, z = a[:nslot], a[nslot]
 
-        e, jacs = jax.vmap(one)(*args, self.measurement)
+            def local(*d):
+                return fn(*(t.retract(x, di) for t, x, di in zip(types, xs, d)), z)
+
+            zeros = tuple(jnp.zeros((t.dim,), x.dtype) for t, x in zip(types, xs))
+            return fn(*xs, z), jax.jacfwd(local, argnums=tuple(range(nslot)))(*zeros)
+
+        e, jacs = jax.vmap(one)(*self._args(values), self.measurement)
         w = self.weight[:, None, None] * self.sqrt_info
         if self.robust is not None:
             rw = jnp.einsum("kij,kj->ki", self.sqrt_info, e)
@@ -163,6 +313,23 @@ class FactorGroup(eqx.Module):
         r = jnp.einsum("kij,kj->ki", w, e)
         J = tuple(jnp.einsum("kij,kjl->kil", w, Jb) for Jb in jacs)
         return r, J
+
+    def objective(self):
+        """``phi(d (D,), x (D,), z, W, w) = 0.5 ||r||^2`` of one factor, ``d`` the concatenated
+        slot tangents at ``x`` (for exact Hessians: :func:`jaxsam.horizontal.adjoint.exact_hessian`)."""
+        types, fn, robust = self.variable_types, self.spec.error, self.robust
+        sizes = [t.dim for t in types]
+        offs = [sum(sizes[:i]) for i in range(len(sizes))]
+
+        def phi(d, x, z, W, w):
+            e = fn(*(t.retract(x[o:o + s], d[o:o + s]) for t, o, s in zip(types, offs, sizes)), z)
+            r = W @ e
+            if robust is not None:
+                r = robust.scale(jnp.sum(r * r)) * r
+            r = w * r
+            return 0.5 * jnp.sum(r * r)
+
+        return phi
 
 
 # --- constructors (validate concrete inputs; trace-safe for tuning) -------------------
@@ -248,6 +415,9 @@ def _range_bearing_edges(r, b, sigma_r, sigma_beta):
 
 def _group(kind, name, indices, z, W, weight=None, robust=None):
     k = z.shape[0]
+    if W.shape[-3:] != (k, factor_kind(kind).dim, factor_kind(kind).dim):
+        raise ValueError(f"{name}: expected ({k}, {factor_kind(kind).dim}, {factor_kind(kind).dim}) "
+                         f"square-root informations, got {tuple(W.shape)}")
     w = jnp.ones((k,)) if weight is None else jnp.asarray(weight, dtype=jnp.float64)
     if w.shape != (k,):
         raise ValueError(f"{name}: weight must have shape ({k},), got {w.shape}")

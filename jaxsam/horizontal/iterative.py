@@ -31,8 +31,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .factors import POSE
-from .linear import Linearization, variable_columns
+from .linear import AbstractLinearSolver, Linearization, logdet_spd
+from .variables import Pose2
 from .structured import _chol3, _lsolve3, _mm3, _mtm3, _usolve3
 
 __all__ = ["BlockJacobiPCG", "PCGSystem"]
@@ -45,8 +45,8 @@ class PCGSystem(NamedTuple):
         jacobians: per group ``(k, d, D)`` whitened Jacobian of the concatenated slots, with
             the columns of fixed variables zeroed.
         g: ``(n,)`` gradient ``A^T r`` (fixed entries 0).
-        pose_blocks: ``(N, 3, 3)`` diagonal blocks of ``H`` (fixed poses: identity rows).
-        point_blocks: ``(M, 2, 2)``.
+        blocks: per variable type of the layout, ``(count, dim, dim)`` diagonal blocks of
+            ``H`` (fixed variables: identity).
         diag: ``(n,)`` diagonal of ``H`` (fixed entries 1).
         pose_sub: ``(N, 3, 3)`` blocks ``H[i, i-1]`` between consecutive pose ids (zero for
             ``preconditioner="block_jacobi"``).
@@ -54,15 +54,21 @@ class PCGSystem(NamedTuple):
 
     jacobians: tuple
     g: jax.Array
-    pose_blocks: jax.Array
-    point_blocks: jax.Array
+    blocks: tuple
     diag: jax.Array
     pose_sub: jax.Array
 
+    @property
+    def pose_blocks(self):
+        return self.blocks[0]
+
+    @property
+    def point_blocks(self):
+        return self.blocks[1]
+
 
 def _columns(problem, group):
-    return jnp.concatenate([variable_columns(problem, s, idx)
-                            for s, idx in zip(group.slots, group.indices)], 1)
+    return problem.layout.group_columns(group)
 
 
 def _chol_chain(D, L):
@@ -99,7 +105,7 @@ def _apply_chain(C, M, r):
     return X
 
 
-class BlockJacobiPCG(eqx.Module):
+class BlockJacobiPCG(AbstractLinearSolver):
     """Conjugate gradients on ``H + damping * diag(H)``, block-diagonal or chain preconditioned.
 
     Works for any problem (no structure to build: ``BlockJacobiPCG()``).
@@ -128,11 +134,11 @@ class BlockJacobiPCG(eqx.Module):
                              f"{self.rtol!r}, {self.max_iters!r}")
 
     def build(self, problem, lin: Linearization) -> PCGSystem:
-        n, N, M = problem.num_variables, problem.num_poses, problem.num_points
+        lay = problem.layout
+        n, N = problem.num_variables, problem.num_poses
         free = problem.free_mask()
         g = jnp.zeros((n,), free.dtype)
-        pb = jnp.zeros((N, 3, 3), free.dtype)
-        lb = jnp.zeros((M, 2, 2), free.dtype)
+        blocks = [jnp.zeros((c, t.dim, t.dim), free.dtype) for t, c in zip(lay.types, lay.counts)]
         sub = jnp.zeros((N, 3, 3), free.dtype)
         Js = []
         for grp, r, J in zip(problem.groups, lin.residuals, lin.jacobians):
@@ -141,18 +147,14 @@ class BlockJacobiPCG(eqx.Module):
             Js.append(Jc)
             g = g.at[cols.reshape(-1)].add(jnp.einsum("kda,kd->ka", Jc, r).reshape(-1))
             offs, off = [], 0
-            for s, idx in zip(grp.slots, grp.indices):
-                w = 3 if s == POSE else 2
+            for t, idx in zip(grp.variable_types, grp.indices):
                 offs.append(off)
-                Jb = Jc[:, :, off:off + w]
-                blk = jnp.einsum("kda,kdb->kab", Jb, Jb)
-                if s == POSE:
-                    pb = pb.at[idx].add(blk)
-                else:
-                    lb = lb.at[idx].add(blk)
-                off += w
+                Jb = Jc[:, :, off:off + t.dim]
+                i = lay.position(t)
+                blocks[i] = blocks[i].at[idx].add(jnp.einsum("kda,kdb->kab", Jb, Jb))
+                off += t.dim
             if self.preconditioner == "chain":
-                ps = [(o, idx) for s, o, idx in zip(grp.slots, offs, grp.indices) if s == POSE]
+                ps = [(o, idx) for t, o, idx in zip(grp.variable_types, offs, grp.indices) if t is Pose2]
                 for a in range(len(ps)):
                     for b in range(len(ps)):
                         if a == b:   # a slot with itself is a diagonal block (done above)
@@ -162,26 +164,26 @@ class BlockJacobiPCG(eqx.Module):
                         hit = (ia == ib + 1).astype(Jc.dtype)
                         blk = jnp.einsum("kda,kdb->kab", Jc[:, :, oa:oa + 3], Jc[:, :, ob:ob + 3])
                         sub = sub.at[ia].add(blk * hit[:, None, None])
-        fp, fl = free[:3 * N].reshape(N, 3), free[3 * N:].reshape(M, 2)
-        pb = pb + jax.vmap(jnp.diag)(1.0 - fp)
-        lb = lb + jax.vmap(jnp.diag)(1.0 - fl)
-        diag = jnp.concatenate([jnp.diagonal(pb, axis1=1, axis2=2).reshape(-1),
-                                jnp.diagonal(lb, axis1=1, axis2=2).reshape(-1)])
-        return PCGSystem(tuple(Js), g * free, pb, lb, diag, sub)
+        out, diag = [], []
+        for t, c, o, B in zip(lay.types, lay.counts, lay.offsets, blocks):
+            B = B + jax.vmap(jnp.diag)(1.0 - free[o:o + t.dim * c].reshape(c, t.dim))
+            out.append(B)
+            diag.append(jnp.diagonal(B, axis1=1, axis2=2).reshape(-1))
+        return PCGSystem(tuple(Js), g * free, tuple(out), jnp.concatenate(diag), sub)
 
     def _cg(self, problem, system: PCGSystem, B, damping):
         """``(H + damping * clip(diag H)) X = B`` for ``B`` ``(n, m)``."""
+        lay = problem.layout
         N = problem.num_poses
         free = problem.free_mask()
         cols = [_columns(problem, grp) for grp in problem.groups]
         dd = jnp.zeros_like(system.diag) if damping is None else \
             damping * jnp.clip(system.diag, 1e-9, 1e32)
-        Dp = system.pose_blocks + jax.vmap(jnp.diag)(dd[:3 * N].reshape(N, 3))
+        damped = [Bt + jax.vmap(jnp.diag)(dd[o:o + t.dim * c].reshape(c, t.dim))
+                  for t, c, o, Bt in zip(lay.types, lay.counts, lay.offsets, system.blocks)]
         if self.preconditioner == "chain":
-            Cc, Mc = _chol_chain(Dp, system.pose_sub)
-        else:
-            pinv = jnp.linalg.inv(Dp)
-        linv = jnp.linalg.inv(system.point_blocks + jax.vmap(jnp.diag)(dd[3 * N:].reshape(-1, 2)))
+            Cc, Mc = _chol_chain(damped[0], system.pose_sub)
+        inv = [jnp.linalg.inv(Bt) if c else Bt for Bt, c in zip(damped, lay.counts)]
 
         def matvec(x):
             y = (1.0 - free) * x + dd * x
@@ -191,12 +193,14 @@ class BlockJacobiPCG(eqx.Module):
             return y
 
         def precond(x):
-            if self.preconditioner == "chain":
-                xp = _apply_chain(Cc, Mc, x[:3 * N].reshape(N, 3)).reshape(-1)
-            else:
-                xp = jnp.einsum("nab,nb->na", pinv, x[:3 * N].reshape(N, 3)).reshape(-1)
-            xl = jnp.einsum("nab,nb->na", linv, x[3 * N:].reshape(-1, 2)).reshape(-1)
-            return jnp.concatenate([xp, xl])
+            parts = []
+            for i, (t, c, o) in enumerate(zip(lay.types, lay.counts, lay.offsets)):
+                xt = x[o:o + t.dim * c].reshape(c, t.dim)
+                if i == 0 and self.preconditioner == "chain" and N:
+                    parts.append(_apply_chain(Cc, Mc, xt).reshape(-1))
+                else:
+                    parts.append(jnp.einsum("nab,nb->na", inv[i], xt).reshape(-1))
+            return jnp.concatenate(parts)
 
         def one(b):
             x, _ = jax.scipy.sparse.linalg.cg(matvec, b, tol=self.rtol, atol=0.0,
@@ -204,6 +208,17 @@ class BlockJacobiPCG(eqx.Module):
             return x
 
         return jax.vmap(one, in_axes=1, out_axes=1)(B)
+
+    def logdet(self, problem, system: PCGSystem):
+        """``log det H`` by a dense Cholesky of ``H`` assembled from the factors: exact but
+        ``O(n^3)`` (CG gives no determinant); use a direct solver for large problems."""
+        n = problem.num_variables
+        free = problem.free_mask()
+        H = jnp.diag(1.0 - free)
+        for J, grp in zip(system.jacobians, problem.groups):
+            c = _columns(problem, grp)
+            H = H.at[c[:, :, None], c[:, None, :]].add(jnp.einsum("kda,kdb->kab", J, J))
+        return logdet_spd(H.reshape(n, n))
 
     def solve(self, problem, system: PCGSystem, damping):
         free = problem.free_mask()

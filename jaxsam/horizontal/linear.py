@@ -1,15 +1,25 @@
-"""Linear solvers for the Gauss-Newton / Levenberg-Marquardt step.
+"""Linear solvers for the Gauss-Newton / Levenberg-Marquardt step: one abstract interface.
 
-Each solver is an ``eqx.Module`` with three methods, so the nonlinear solver never needs to
-know how the normal equations are stored:
+Every linear solver subclasses :class:`AbstractLinearSolver` (an ``eqx.Module``), so the
+nonlinear loop, the marginals, the adjoint and the tuning code never need to know how the
+normal equations are stored:
 
 - ``build(problem, lin) -> system``: normal equations ``H = A^T A``, ``g = A^T r`` from the
-  per-factor whitened Jacobian blocks ``lin`` (paper eq. 2-3), fixed variables removed.
+  per-factor whitened Jacobian blocks ``lin`` (paper eq. 2-3), fixed variables removed
+  (their Jacobian columns zeroed, their diagonal set to 1).
 - ``solve(problem, system, damping) -> delta``: ``(H + damping * D) delta = -g``, with ``D``
   the clipped diagonal of ``H`` (Marquardt's scaling); ``damping = 0`` is Gauss-Newton.
 - ``solve_rhs(problem, system, rhs) -> H^-1 rhs`` (undamped; fixed variables give 0): for
   implicit differentiation at the optimum.
 - ``covariance_columns(problem, system, cols) -> H^-1[:, cols]``: for marginals.
+- ``logdet(problem, system) -> log det H`` (fixed variables contribute 0): for the Laplace
+  likelihood of the tuning code; reverse-differentiable.
+
+Implementations: :class:`DenseCholesky` (here), ``ChainSchur``
+(:mod:`~jaxsam.horizontal.structured`), ``BlockJacobiPCG``
+(:mod:`~jaxsam.horizontal.iterative`) and the sparse direct solver
+(:mod:`~jaxsam.horizontal.sparse`). Columns come from the problem's
+:class:`~jaxsam.horizontal.problem.Layout`.
 
 :class:`DenseCholesky` assembles the dense ``n x n`` matrix with segment sums of the blocks
 and factors it with LAPACK's Cholesky: exact, simple, differentiable, and the right choice
@@ -18,15 +28,15 @@ for small problems (n up to ~1000). Larger problems want a structured solver.
 
 from __future__ import annotations
 
+import abc
 from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .factors import POSE
-
-__all__ = ["Linearization", "linearize", "variable_columns", "DenseCholesky", "DenseSystem"]
+__all__ = ["AbstractLinearSolver", "Linearization", "linearize", "variable_columns", "DenseCholesky",
+           "DenseSystem", "dense_normal_equations"]
 
 
 class Linearization(NamedTuple):
@@ -40,21 +50,47 @@ def linearize(problem, values) -> Linearization:
     """Whitened residuals and per-factor Jacobian blocks of every group at ``values``."""
     rs, js = [], []
     for g in problem.groups:
-        r, J = g.linearize(values.poses, values.points)
+        r, J = g.linearize(values)
         rs.append(r)
         js.append(J)
     return Linearization(tuple(rs), tuple(js))
 
 
-def variable_columns(problem, slot: str, idx):
-    """Columns of the flat variable vector for variables ``idx`` of kind ``slot``: ``(k, dim)``."""
-    if slot == POSE:
-        return 3 * idx[:, None] + jnp.arange(3)[None, :]
-    return 3 * problem.num_poses + 2 * idx[:, None] + jnp.arange(2)[None, :]
+def variable_columns(problem, slot, idx):
+    """Columns of the flat variable vector for variables ``idx`` of type ``slot``: ``(k, dim)``."""
+    return problem.layout.columns(slot, idx)
 
 
-def _marquardt_diagonal(diag):
+def marquardt_diagonal(diag):
+    """Marquardt's damping scale: the diagonal of ``H`` clipped to ``[1e-9, 1e32]``."""
     return jnp.clip(diag, 1e-9, 1e32)
+
+
+_marquardt_diagonal = marquardt_diagonal
+
+
+class AbstractLinearSolver(eqx.Module):
+    """The interface of every linear solver (see the module docstring)."""
+
+    @abc.abstractmethod
+    def build(self, problem, lin: Linearization):
+        """Normal equations in this solver's storage."""
+
+    @abc.abstractmethod
+    def solve(self, problem, system, damping):
+        """``(H + damping * clip(diag H)) delta = -g``; fixed entries 0."""
+
+    @abc.abstractmethod
+    def solve_rhs(self, problem, system, rhs):
+        """``H^-1 rhs`` (undamped); fixed entries 0."""
+
+    @abc.abstractmethod
+    def covariance_columns(self, problem, system, cols):
+        """``H^-1[:, cols]`` ``(n, len(cols))``; fixed rows and columns 0."""
+
+    @abc.abstractmethod
+    def logdet(self, problem, system):
+        """``log det H`` over the free variables."""
 
 
 class DenseSystem(NamedTuple):
@@ -62,26 +98,29 @@ class DenseSystem(NamedTuple):
     g: jax.Array  # (n,)
 
 
-class DenseCholesky(eqx.Module):
+def dense_normal_equations(problem, lin: Linearization) -> DenseSystem:
+    """Dense ``H`` (fixed rows/columns identity) and ``g`` (fixed entries 0)."""
+    n = problem.num_variables
+    free = problem.free_mask()
+    H = jnp.zeros((n, n))
+    g = jnp.zeros((n,))
+    for grp, r, J in zip(problem.groups, lin.residuals, lin.jacobians):
+        cols = problem.layout.group_columns(grp)
+        Jc = jnp.concatenate(J, 2)
+        g = g.at[cols].add(jnp.einsum("kdi,kd->ki", Jc, r))
+        H = H.at[cols[:, :, None], cols[:, None, :]].add(jnp.einsum("kdi,kdj->kij", Jc, Jc))
+    H = H * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
+    return DenseSystem(H, g * free)
+
+
+class DenseCholesky(AbstractLinearSolver):
     """Dense normal equations and Cholesky: ``O(n^3)``, for small problems and references."""
 
     def build(self, problem, lin: Linearization) -> DenseSystem:
-        n = problem.num_variables
-        H = jnp.zeros((n, n))
-        g = jnp.zeros((n,))
-        for grp, r, J in zip(problem.groups, lin.residuals, lin.jacobians):
-            cols = [variable_columns(problem, s, idx) for s, idx in zip(grp.slots, grp.indices)]
-            for a, (ca, Ja) in enumerate(zip(cols, J)):
-                g = g.at[ca].add(jnp.einsum("kdi,kd->ki", Ja, r))
-                for b, (cb, Jb) in enumerate(zip(cols, J)):
-                    blk = jnp.einsum("kdi,kdj->kij", Ja, Jb)
-                    H = H.at[ca[:, :, None], cb[:, None, :]].add(blk)
-        free = problem.free_mask()
-        H = H * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
-        return DenseSystem(H, g * free)
+        return dense_normal_equations(problem, lin)
 
     def solve(self, problem, system: DenseSystem, damping):
-        D = _marquardt_diagonal(jnp.diag(system.H))
+        D = marquardt_diagonal(jnp.diag(system.H))
         A = system.H + damping * jnp.diag(D)
         c = jax.scipy.linalg.cho_factor(A, lower=True)
         return -jax.scipy.linalg.cho_solve(c, system.g) * problem.free_mask()
@@ -97,3 +136,27 @@ class DenseCholesky(eqx.Module):
         c = jax.scipy.linalg.cho_factor(system.H, lower=True)
         free = problem.free_mask()
         return jax.scipy.linalg.cho_solve(c, E) * free[:, None] * free[cols][None, :]
+
+    def logdet(self, problem, system: DenseSystem):
+        return logdet_spd(system.H)
+
+
+@jax.custom_vjp
+def logdet_spd(H):
+    """``log det H`` of a symmetric positive definite ``H`` by one Cholesky; its reverse mode
+    reuses the factor (cotangent ``H^-1``, by ``cho_solve`` against the identity)."""
+    L = jnp.linalg.cholesky(H)
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), -1)
+
+
+def _logdet_fwd(H):
+    L = jnp.linalg.cholesky(H)
+    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L, axis1=-2, axis2=-1)), -1), L
+
+
+def _logdet_bwd(L, g):
+    eye = jnp.broadcast_to(jnp.eye(L.shape[-1], dtype=L.dtype), L.shape)
+    return (g[..., None, None] * jax.scipy.linalg.cho_solve((L, True), eye),)
+
+
+logdet_spd.defvjp(_logdet_fwd, _logdet_bwd)

@@ -3,17 +3,23 @@
 One call, :func:`solve`, runs the whole nonlinear least-squares problem of every vehicle as a
 single jit-compiled ``lax.while_loop``. Each iteration linearises every factor group (one
 vmapped ``jacfwd`` per kind), builds the normal equations with the solver's
-``linear_solver`` (see :mod:`jaxsam.horizontal.linear`), solves for the step, and updates the
-variables additively with headings wrapped to ``(-pi, pi]``.
+``linear_solver`` (an :class:`~jaxsam.horizontal.linear.AbstractLinearSolver`; ``None``
+chooses one by a cost model, :func:`default_linear_solver`), solves for the step, and moves
+every variable by its type's retraction (headings wrapped to ``(-pi, pi]``).
+
+There is one damped loop (:func:`damped_loop`); Gauss-Newton is LM without damping, and
+the exact-Hessian Newton polish of the implicit adjoint is the same loop with
+``hessian="exact"``.
+
+Gradients: ``jax.grad`` of any function of ``solve(...)``'s result works out of the box, by
+implicit differentiation at the optimum (``adjoint=ImplicitAdjoint()``, the default; see
+:mod:`jaxsam.horizontal.adjoint`), in optimistix's style.
 
 Why not ``optimistix.least_squares`` directly: its Gauss-Newton and LM solve each step with
 a lineax solver over the Jacobian as a linear operator, which (QR, the default) materialises
 the dense ``m x n`` Jacobian; our step is the block-structured normal equation. The loop
 is otherwise optimistix's design (solver objects, a ``Solution`` with a status code), and
 :func:`solve_optimistix` runs the same problem through optimistix for cross-checks.
-
-``lax.while_loop`` is not reverse-differentiable; derivatives of a solution go through the
-implicit function theorem at the optimum (:mod:`jaxsam.tuning`).
 """
 
 from __future__ import annotations
@@ -23,32 +29,46 @@ from typing import NamedTuple
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from ..geometry import wrap_angle
-from .linear import DenseCholesky, linearize, variable_columns
-from .factors import POINT, POSE
+from .linear import DenseCholesky, DenseSystem, dense_normal_equations, linearize, marquardt_diagonal
 from .problem import Problem, Values, check_values, cost, problem_batch_axes, residuals
+from .variables import Point2, Pose2
 
-__all__ = ["GaussNewton", "LevenbergMarquardt", "Solution", "solve", "solve_batch",
-           "marginal_covariances", "solve_optimistix", "CONVERGED", "MAX_ITERS", "FAILED"]
+__all__ = ["GaussNewton", "LevenbergMarquardt", "Solution", "solve", "solve_batch", "damped_loop",
+           "default_linear_solver", "marginal_covariances", "marginal_covariance", "solve_optimistix",
+           "CONVERGED", "MAX_ITERS", "FAILED"]
 
 CONVERGED, MAX_ITERS, FAILED = 0, 1, 2
 
 
 class GaussNewton(eqx.Module):
-    """Undamped Gauss-Newton; stops when the relative cost decrease is below ``rtol``."""
+    """Undamped Gauss-Newton; stops when the relative cost decrease is below ``rtol``.
+
+    ``linear_solver=None`` (default): chosen by :func:`default_linear_solver`.
+    """
 
     max_iters: int = eqx.field(static=True, default=50)
     rtol: float = eqx.field(static=True, default=1e-10)
     atol: float = eqx.field(static=True, default=1e-12)
-    linear_solver: eqx.Module = DenseCholesky()
+    linear_solver: eqx.Module = None
 
 
 class LevenbergMarquardt(eqx.Module):
     """Levenberg-Marquardt with Marquardt's diagonal scaling ``H + lambda diag(H)``.
 
-    A step that lowers the cost is taken and ``lambda /= lambda_down``; otherwise it is
-    rejected and ``lambda *= lambda_up`` (up to ``max_lambda``).
+    A step that lowers the cost (by more than ``-accept_rtol * cost``) is taken and
+    ``lambda /= lambda_down`` (set to 0 below ``min_lambda``); otherwise it is rejected and
+    ``lambda = max(lambda * lambda_up, lambda_floor)`` (failing above ``max_lambda``).
+    Converged: a taken step lowering the cost by at most ``rtol * cost + atol``, or moving
+    every variable by at most ``step_tol``.
+
+    Attributes:
+        linear_solver: an :class:`~jaxsam.horizontal.linear.AbstractLinearSolver`;
+            ``None`` (default): chosen by :func:`default_linear_solver`.
+        hessian: ``"gauss_newton"`` (``J^T J``, default) or ``"exact"`` (``J^T J`` plus the
+            residual curvature, dense: Newton's method, quadratic at the optimum; used by
+            the implicit adjoint's polish).
     """
 
     max_iters: int = eqx.field(static=True, default=100)
@@ -58,14 +78,23 @@ class LevenbergMarquardt(eqx.Module):
     lambda_up: float = eqx.field(static=True, default=10.0)
     lambda_down: float = eqx.field(static=True, default=10.0)
     max_lambda: float = eqx.field(static=True, default=1e12)
-    linear_solver: eqx.Module = DenseCholesky()
+    min_lambda: float = eqx.field(static=True, default=0.0)
+    lambda_floor: float = eqx.field(static=True, default=1e-12)
+    step_tol: float = eqx.field(static=True, default=1e-12)
+    accept_rtol: float = eqx.field(static=True, default=0.0)
+    hessian: str = eqx.field(static=True, default="gauss_newton")
+    linear_solver: eqx.Module = None
+
+    def __check_init__(self):
+        if self.hessian not in ("gauss_newton", "exact"):
+            raise ValueError(f"LevenbergMarquardt: hessian must be 'gauss_newton' or 'exact', got {self.hessian!r}")
 
 
 class Solution(NamedTuple):
     """Result of :func:`solve`.
 
     Attributes:
-        values: optimised :class:`Values`.
+        values: optimised :class:`Values` (differentiable, see :mod:`~jaxsam.horizontal.adjoint`).
         cost: final chi2 (sum of squared whitened residuals).
         initial_cost: chi2 at the initial values.
         iterations: iterations run (linear solves).
@@ -84,24 +113,59 @@ class Solution(NamedTuple):
         return self.status == CONVERGED
 
 
-def _retract(problem: Problem, values: Values, delta) -> Values:
-    n3 = 3 * problem.num_poses
-    dp = delta[:n3].reshape(problem.num_poses, 3)
-    dl = delta[n3:].reshape(problem.num_points, 2)
-    poses = values.poses + dp
-    poses = poses.at[:, 2].set(wrap_angle(poses[:, 2]))
-    return Values(poses, values.points + dl)
+# --- choosing the linear solver ----------------------------------------------------------
+
+def _indices_concrete(problem) -> bool:
+    return all(not isinstance(i, jax.core.Tracer) for g in problem.groups for i in g.indices)
 
 
-def _solve(problem: Problem, values: Values, solver) -> Solution:
-    ls = solver.linear_solver
+def default_linear_solver(problem: Problem):
+    """The linear solver ``solve`` uses when none is given: a cost model on the structure
+    (:func:`jaxsam.horizontal.auto.choose_linear_solver`). Inside a trace whose index arrays
+    are traced (no structure to analyse), ``DenseCholesky`` up to 3000 variables, else
+    ``BlockJacobiPCG``; build the solver outside ``jit`` to get the structured choice."""
+    if _indices_concrete(problem):
+        from .auto import choose_linear_solver
+        return choose_linear_solver(problem)
+    from .iterative import BlockJacobiPCG
+    return DenseCholesky() if problem.num_variables <= 3000 else BlockJacobiPCG()
+
+
+def with_linear_solver(problem: Problem, solver):
+    """``solver`` (default LM) with its ``linear_solver`` chosen if it is ``None``."""
+    solver = LevenbergMarquardt() if solver is None else solver
+    if not isinstance(solver, (GaussNewton, LevenbergMarquardt)):
+        raise ValueError(f"solve: solver must be GaussNewton or LevenbergMarquardt, got {type(solver).__name__}")
+    if solver.linear_solver is None:
+        solver = eqx.tree_at(lambda s: s.linear_solver, solver, default_linear_solver(problem),
+                             is_leaf=lambda x: x is None)
+    return solver
+
+
+# --- the one damped loop ------------------------------------------------------------------
+
+def _exact_system(problem, values) -> DenseSystem:
+    from .adjoint import exact_hessian
+    free = problem.free_mask()
+    H, g = exact_hessian(problem, values)
+    return DenseSystem(H * free[:, None] * free[None, :] + jnp.diag(1.0 - free), g * free)
+
+
+def damped_loop(problem: Problem, values: Values, solver):
+    """The damped Gauss-Newton / LM / Newton iteration (jit-safe, ``lax.while_loop``).
+
+    Returns ``(Solution, system)``: ``system`` is the last linear system built (at the
+    final values unless the loop stopped on convergence, where it is one step before).
+    """
     damped = isinstance(solver, LevenbergMarquardt)
+    exact = damped and solver.hessian == "exact"
+    ls = DenseCholesky() if exact else solver.linear_solver
+    lay = problem.layout
     c0 = cost(problem, values)
 
     def build(v):
-        return ls.build(problem, linearize(problem, v))
+        return _exact_system(problem, v) if exact else ls.build(problem, linearize(problem, v))
 
-    # carry: values, cost, system, lambda, iteration, done, status
     lam0 = jnp.asarray(solver.initial_lambda if damped else 0.0)
     init = (values, c0, build(values), lam0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(MAX_ITERS))
 
@@ -111,19 +175,27 @@ def _solve(problem: Problem, values: Values, solver) -> Solution:
     def body(c):
         v, f, system, lam, it, _, _ = c
         delta = ls.solve(problem, system, lam)
-        v_new = _retract(problem, v, delta)
+        v_new = lay.retract(v, delta)
         f_new = cost(problem, v_new)
         finite = jnp.isfinite(f_new) & jnp.all(jnp.isfinite(delta))
-        accept = finite & ((f_new <= f) | (not damped))
+        if damped:
+            accept = finite & (f_new <= f + solver.accept_rtol * jnp.abs(f))
+        else:
+            accept = finite
         decrease = f - f_new
+        step = jnp.max(jnp.abs(delta)) if delta.size else jnp.zeros(())
         small = (jnp.abs(decrease) <= solver.rtol * f + solver.atol) | \
-                (jnp.max(jnp.abs(delta)) <= 1e-12)
+                (step <= (solver.step_tol if damped else 1e-12))
         conv = accept & small
         v_next = jax.tree.map(lambda a, b: jnp.where(accept, a, b), v_new, v)
         f_next = jnp.where(accept, f_new, f)
         system_next = jax.lax.cond(accept & ~conv, build, lambda _: system, v_next)
         if damped:
-            lam_next = jnp.where(accept, jnp.maximum(lam / solver.lambda_down, 1e-12), lam * solver.lambda_up)
+            if solver.min_lambda > 0:   # Newton-style: back to undamped steps near the optimum
+                down = jnp.where(lam > solver.min_lambda, lam / solver.lambda_down, 0.0)
+            else:
+                down = jnp.maximum(lam / solver.lambda_down, solver.lambda_floor)
+            lam_next = jnp.where(accept, down, jnp.maximum(lam * solver.lambda_up, solver.lambda_floor))
             exhausted = lam_next > solver.max_lambda
             # a rejected step with tiny damping-free change is convergence at the optimum
             conv = conv | (~accept & finite & (jnp.abs(decrease) <= solver.rtol * f + solver.atol))
@@ -134,31 +206,54 @@ def _solve(problem: Problem, values: Values, solver) -> Solution:
         status = jnp.where(conv, CONVERGED, jnp.where(exhausted, FAILED, MAX_ITERS))
         return (v_next, f_next, system_next, lam_next, it + 1, done, status)
 
-    v, f, _, _, it, _, status = jax.lax.while_loop(cond, body, init)
+    v, f, system, _, it, _, status = jax.lax.while_loop(cond, body, init)
     status = jnp.where(jnp.isfinite(f), status, FAILED)
-    return Solution(v, f, c0, it, status)
+    return Solution(v, f, c0, it, status), system
 
 
-_solve_jit = eqx.filter_jit(_solve)
+def _solve_impl(problem, values, solver, adjoint):
+    if adjoint is None:
+        return damped_loop(problem, values, solver)[0]
+    return adjoint.solve(problem, values, solver)
 
 
-def solve(problem: Problem, values: Values, solver=None) -> Solution:
-    """Solve ``problem`` from initial ``values`` with ``solver`` (default LM, dense Cholesky).
+_solve_jit = eqx.filter_jit(_solve_impl)
 
-    One jit-compiled call; problems of the same structure reuse the compiled code. Inside a
-    ``jax.jit`` or ``vmap`` call, use ``_solve`` semantics directly (validation is skipped
-    for traced inputs).
+
+def solve(problem: Problem, values: Values, solver=None, *, adjoint="implicit") -> Solution:
+    """Solve ``problem`` from initial ``values`` with ``solver`` (default LM).
+
+    One jit-compiled call; problems of the same structure reuse the compiled code. Safe to
+    call inside ``jax.jit`` / ``vmap`` (validation is skipped for traced inputs) and to
+    differentiate: ``jax.grad`` of a function of the result with respect to the problem's
+    measurements, square-root informations, weights (and so the noise sigmas they are made
+    from) goes through the implicit function theorem at the optimum.
+
+    Args:
+        solver: :class:`LevenbergMarquardt` (default) or :class:`GaussNewton`; a ``None``
+            ``linear_solver`` is chosen by :func:`default_linear_solver`.
+        adjoint: ``"implicit"`` (default, :class:`~jaxsam.horizontal.adjoint.ImplicitAdjoint`
+            with its defaults), an ``ImplicitAdjoint(...)``, or ``None`` (no custom
+            derivative: reverse mode then fails on the ``while_loop``).
     """
-    solver = LevenbergMarquardt() if solver is None else solver
+    from .adjoint import ImplicitAdjoint
+
+    if isinstance(adjoint, str):
+        if adjoint != "implicit":
+            raise ValueError(f"solve: adjoint must be 'implicit', an ImplicitAdjoint or None, got {adjoint!r}")
+        adjoint = ImplicitAdjoint()
+    if not (adjoint is None or isinstance(adjoint, ImplicitAdjoint)):
+        raise ValueError(f"solve: adjoint must be 'implicit', an ImplicitAdjoint or None, got {type(adjoint).__name__}")
+    solver = with_linear_solver(problem, solver)
     values = check_values(problem, values)
-    return _solve_jit(problem, values, solver)
+    return _solve_jit(problem, values, solver, adjoint)
 
 
 @eqx.filter_jit
 def _solve_batch(problem, values, solver, batch_size=None):
     axes = problem_batch_axes(problem)
     if batch_size is None:
-        return jax.vmap(lambda p, v: _solve(p, v, solver), in_axes=(axes, 0))(problem, values)
+        return jax.vmap(lambda p, v: damped_loop(p, v, solver)[0], in_axes=(axes, 0))(problem, values)
     # lax.map over the batch: split the stacked data from the shared structure
     isl = lambda x: x is None  # noqa: E731
     data = jax.tree.map(lambda a, x: x if a == 0 else None, axes, problem, is_leaf=isl)
@@ -167,7 +262,7 @@ def _solve_batch(problem, values, solver, batch_size=None):
     def one(args):
         d, v = args
         p = jax.tree.map(lambda a, x, y: x if a == 0 else y, axes, d, shared, is_leaf=isl)
-        return _solve(p, v, solver)
+        return damped_loop(p, v, solver)[0]
 
     return jax.lax.map(one, (data, values), batch_size=None if batch_size == 1 else batch_size)
 
@@ -175,7 +270,8 @@ def _solve_batch(problem, values, solver, batch_size=None):
 def solve_batch(problems: Problem, values: Values, solver=None, *, batch_size="auto") -> Solution:
     """Solve a stack of same-structure problems (:func:`stack_problems`) in one compiled call.
 
-    ``values`` has a leading batch axis on ``poses`` and ``points``.
+    ``values`` has a leading batch axis on every array. The linear solver is chosen as in
+    :func:`solve` (the stacked problems share their structure).
 
     Args:
         batch_size: problems advanced together by ``vmap`` inside a ``lax.map`` over the
@@ -184,43 +280,117 @@ def solve_batch(problems: Problem, values: Values, solver=None, *, batch_size="a
             ``1``: one after another in one compiled loop. ``"auto"`` (default): 1 on CPU,
             where it is measured fastest (benchmarks/README.md), else ``None``.
     """
-    solver = LevenbergMarquardt() if solver is None else solver
+    solver = with_linear_solver(problems, solver)
     if batch_size == "auto":
         batch_size = 1 if jax.default_backend() == "cpu" else None
     if batch_size is not None and (not isinstance(batch_size, int) or batch_size < 1):
         raise ValueError(f"solve_batch: batch_size must be None, 'auto' or an int >= 1, got {batch_size!r}")
-    return _solve_batch(problems, Values(jnp.asarray(values.poses), jnp.asarray(values.points)), solver,
-                        batch_size)
+    values = Values(jnp.asarray(values.poses), jnp.asarray(values.points),
+                    {k: jnp.asarray(v) for k, v in (getattr(values, "extra", None) or {}).items()})
+    return _solve_batch(problems, values, solver, batch_size)
 
 
-def marginal_covariances(problem: Problem, values: Values, poses=(), points=(), linear_solver=None):
+# --- marginal covariances -------------------------------------------------------------------
+
+@eqx.filter_jit
+def _marginal_blocks(problem, values, requests, ls, frame):
+    """``tuple`` of ``(k, d, d)`` marginal blocks, one per ``(type, ids)`` request (jit-safe)."""
+    lay = problem.layout
+    system = ls.build(problem, linearize(problem, values))
+    cols = [lay.columns(t, ids) for t, ids in requests]
+    flat = jnp.concatenate([c.reshape(-1) for c in cols]) if cols else jnp.zeros((0,), jnp.int32)
+    C = ls.covariance_columns(problem, system, flat)          # (n, len(flat))
+    out, off = [], 0
+    for (t, ids), c in zip(requests, cols):
+        k, d = c.shape
+        blk = C[c[:, :, None], off + (d * jnp.arange(k))[:, None, None] + jnp.arange(d)[None, None, :]]
+        if frame == "body":
+            T = t.body_jacobian(values[t][ids])               # delta_world = T delta_body
+            Tinv = jnp.linalg.inv(T)
+            blk = Tinv @ blk @ jnp.swapaxes(Tinv, -1, -2)
+        out.append(blk)
+        off += k * d
+    return tuple(out)
+
+
+def _check_ids(problem, vtype, ids, what):
+    ids_np = None if isinstance(ids, jax.core.Tracer) else np.asarray(ids)
+    n = problem.layout.count(vtype)
+    if ids_np is not None:
+        if ids_np.size and not np.issubdtype(ids_np.dtype, np.integer):
+            raise ValueError(f"marginal covariances: {what} ids must be integers, got {ids_np.dtype}")
+        bad = ids_np[(ids_np < 0) | (ids_np >= n)] if ids_np.size else ids_np
+        if bad.size:
+            raise ValueError(f"marginal covariances: {what} id {int(bad[0])} out of range "
+                             f"(the problem has {n} {vtype.name}s, ids 0..{n - 1})")
+    return jnp.asarray(ids, dtype=jnp.int32).reshape(-1)
+
+
+def _unconstrained(problem, values, limit=3000):
+    """Names of variables in the null space of ``H`` (dense check for ``n <= limit``)."""
+    lay = problem.layout
+    system = dense_normal_equations(problem, linearize(problem, values)) if problem.num_variables <= limit else None
+    if system is None:
+        return []
+    H = np.asarray(system.H)
+    w, V = np.linalg.eigh(0.5 * (H + H.T))
+    null = V[:, w <= 1e-10 * max(float(np.abs(w).max()), 1.0)]
+    cols = np.flatnonzero(np.any(np.abs(null) > 1e-3, axis=1))
+    names = []
+    for c in cols:
+        nm = lay.describe(int(c))
+        if nm not in names:
+            names.append(nm)
+    return names
+
+
+def _marginals_checked(problem, values, requests, linear_solver, frame):
+    if frame not in ("world", "body"):
+        raise ValueError(f"marginal covariances: frame must be 'world' or 'body', got {frame!r}")
+    ls = DenseCholesky() if linear_solver is None else linear_solver
+    out = _marginal_blocks(problem, values, tuple(requests), ls, frame)
+    concrete = not any(isinstance(b, jax.core.Tracer) for b in out)
+    if concrete and not all(bool(np.all(np.isfinite(np.asarray(b)))) for b in out):
+        names = _unconstrained(problem, values)
+        detail = (f"unconstrained: {', '.join(names[:10])}{' ...' if len(names) > 10 else ''}"
+                  if names else "the information matrix is singular or indefinite")
+        raise ValueError(f"marginal covariances: the system is singular ({detail}); add priors or "
+                         "fix variables (make_problem(gauge='auto') fixes one pose per component)")
+    return out
+
+
+def marginal_covariances(problem: Problem, values: Values, poses=(), points=(), linear_solver=None, *,
+                         frame: str = "world"):
     """Marginal covariances at ``values`` (normally the optimum): ``H^-1`` blocks.
 
     Args:
         poses: pose ids; returns ``(len(poses), 3, 3)`` blocks ``[x, y, psi]``.
         points: point ids; returns ``(len(points), 2, 2)`` blocks.
+        linear_solver: default ``DenseCholesky()``; any linear solver of the problem.
+        frame: ``"world"`` (default): the solver's tangent, pose perturbations in the world
+            frame; ``"body"``: GTSAM's ``Marginals`` convention, pose position perturbations
+            in the pose's own frame (``Sigma_body = T^-1 Sigma_world T^-T`` with
+            ``T = blockdiag(R(psi), 1)``). Points are the same in both.
 
     Returns:
         ``(pose_covs, point_covs)``. Fixed variables have zero covariance.
+
+    Raises:
+        ValueError: an id out of range (negative ids are not wrapped), an unknown frame, or
+            a singular system (naming the unconstrained variables).
     """
-    ls = DenseCholesky() if linear_solver is None else linear_solver
-    return _marginals(problem, values, jnp.asarray(poses, dtype=jnp.int32).reshape(-1),
-                      jnp.asarray(points, dtype=jnp.int32).reshape(-1), ls)
+    req = ((Pose2, _check_ids(problem, Pose2, poses, "pose")),
+           (Point2, _check_ids(problem, Point2, points, "point")))
+    return _marginals_checked(problem, values, req, linear_solver, frame)
 
 
-@eqx.filter_jit
-def _marginals(problem, values, pose_ids, point_ids, ls):
-    system = ls.build(problem, linearize(problem, values))
-    pc = variable_columns(problem, POSE, pose_ids)
-    lc = variable_columns(problem, POINT, point_ids)
-    cols = jnp.concatenate([pc.reshape(-1), lc.reshape(-1)])
-    C = ls.covariance_columns(problem, system, cols)  # (n, len(cols))
-    kp, kl = pose_ids.shape[0], point_ids.shape[0]
-    # block i of the selection: rows cols_i, columns (position of cols_i in `cols`)
-    pose_covs = C[pc[:, :, None], (3 * jnp.arange(kp))[:, None, None] + jnp.arange(3)[None, None, :]]
-    off = 3 * kp
-    point_covs = C[lc[:, :, None], off + (2 * jnp.arange(kl))[:, None, None] + jnp.arange(2)[None, None, :]]
-    return pose_covs, point_covs
+def marginal_covariance(problem: Problem, values: Values, vtype, ids, linear_solver=None, *,
+                        frame: str = "world"):
+    """Marginal covariances ``(len(ids), dim, dim)`` of variables ``ids`` of type ``vtype``
+    (any variable type; see :func:`marginal_covariances` for ``frame`` and the errors)."""
+    t = problem.layout.types[problem.layout.position(vtype)]
+    return _marginals_checked(problem, values, ((t, _check_ids(problem, t, ids, t.name)),),
+                              linear_solver, frame)[0]
 
 
 def solve_optimistix(problem: Problem, values: Values, solver=None, max_steps: int = 200):
@@ -232,18 +402,16 @@ def solve_optimistix(problem: Problem, values: Values, solver=None, max_steps: i
 
     solver = optx.LevenbergMarquardt(rtol=1e-12, atol=1e-12) if solver is None else solver
     values = check_values(problem, values)
+    lay = problem.layout
     free = problem.free_mask()
-    x0 = jnp.concatenate([values.poses.reshape(-1), values.points.reshape(-1)])
+    x0 = lay.flatten(values)
 
     def unflat(x):
-        x = jnp.where(free > 0, x, x0)
-        n3 = 3 * problem.num_poses
-        return Values(x[:n3].reshape(-1, 3), x[n3:].reshape(-1, 2))
+        return lay.unflatten(jnp.where(free > 0, x, x0))
 
     def fn(x, _):
         return residuals(problem, unflat(x))
 
     sol = optx.least_squares(fn, solver, x0, max_steps=max_steps, throw=False)
-    v = unflat(sol.value)
-    v = Values(v.poses.at[:, 2].set(wrap_angle(v.poses[:, 2])), v.points)
+    v = lay.retract(lay.unflatten(x0), free * (sol.value - x0))
     return v, cost(problem, v)

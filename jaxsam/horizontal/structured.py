@@ -40,8 +40,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .factors import POSE
-from .linear import Linearization
+from .linear import AbstractLinearSolver, Linearization
+from .variables import Pose2
 
 __all__ = ["ChainSchur", "ChainSystem", "chain_structure", "ChainStructure"]
 
@@ -83,7 +83,7 @@ def chain_structure(problem, border_poses=None) -> ChainStructure:
     N = problem.num_poses
     pairs = []
     for g in problem.groups:
-        pose_slots = [_np_index(idx) for s, idx in zip(g.slots, g.indices) if s == POSE]
+        pose_slots = [_np_index(idx) for t, idx in zip(g.variable_types, g.indices) if t is Pose2]
         for a in range(len(pose_slots)):
             for b in range(a + 1, len(pose_slots)):
                 pa, pb = pose_slots[a], pose_slots[b]
@@ -111,22 +111,17 @@ def chain_structure(problem, border_poses=None) -> ChainStructure:
     adj = cp[np.abs(pos[cp[:, 0]] - pos[cp[:, 1]]) == 1]
     linked[np.maximum(pos[adj[:, 0]], pos[adj[:, 1]])] = True
     breaks = int(chain.size - 1 - linked[1:chain.size].sum()) if chain.size else 0
-    chain_cols = 3 * chain[:, None] + np.arange(3)[None, :]
-    border_cols = np.concatenate([(3 * bposes[:, None] + np.arange(3)[None, :]).reshape(-1),
-                                  3 * N + np.arange(2 * problem.num_points)])
+    lay = problem.layout
+    chain_cols = lay.columns(Pose2, chain, np)
+    # border: its poses, then every non-pose variable (points and other types)
+    border_cols = np.concatenate([lay.columns(Pose2, bposes, np).reshape(-1),
+                                  np.arange(lay.offsets[1], lay.num_variables)])
     return ChainStructure(chain, bposes, chain_cols, border_cols.astype(np.int64), breaks)
 
 
 def _group_columns(problem, g):
-    """``(k, D)`` flat variable columns of each factor's concatenated slots (NumPy)."""
-    cols = []
-    for s, idx in zip(g.slots, g.indices):
-        i = _np_index(idx)
-        if s == POSE:
-            cols.append(3 * i[:, None] + np.arange(3)[None, :])
-        else:
-            cols.append(3 * problem.num_poses + 2 * i[:, None] + np.arange(2)[None, :])
-    return np.concatenate(cols, 1)
+    """``(k, D)`` flat variable columns of each factor's concatenated slots (NumPy; the layout's)."""
+    return problem.layout.group_columns(g, np)
 
 
 # --- batched 3 x 3 kernels (elementwise, so XLA fuses them inside the scan) -------------
@@ -215,6 +210,31 @@ def _chain_border_solve(D, L, E, Hbb, Rc, Rb, unroll):
     return xc, xb
 
 
+def _chain_border_logdet(D, L, E, Hbb, unroll):
+    """``log det [[A, E], [E^T, Hbb]]`` with ``A`` block tridiagonal (see
+    :func:`_chain_border_solve`): ``2 sum log diag C_s + log det (Hbb - W^T W)``."""
+    S, b = E.shape[0], E.shape[2]
+    if S == 0:
+        return 2.0 * jnp.sum(jnp.log(jnp.diag(jnp.linalg.cholesky(Hbb))))
+
+    def fwd(carry, x):
+        Cp, Wp = carry
+        Ds, Ls, Es = x
+        M = _lsolve3(Cp, Ls.T).T
+        C = _chol3(Ds - _mm3(M, M.T))
+        W = _lsolve3(C, Es - _mm3(M, Wp))
+        return (C, W), (jnp.diagonal(C), W)
+
+    L = L.at[0].set(0.0)
+    init = (jnp.eye(3, dtype=D.dtype), jnp.zeros((3, b), D.dtype))
+    _, (dC, W) = jax.lax.scan(fwd, init, (D, L, E), unroll=unroll)
+    out = 2.0 * jnp.sum(jnp.log(dC))
+    if b:
+        Wf = W.reshape(3 * S, b)
+        out = out + 2.0 * jnp.sum(jnp.log(jnp.diag(jnp.linalg.cholesky(Hbb - Wf.T @ Wf))))
+    return out
+
+
 # --- the solver object ------------------------------------------------------------------
 
 class ChainSystem(NamedTuple):
@@ -235,7 +255,7 @@ class ChainSystem(NamedTuple):
     diag: jax.Array
 
 
-class ChainSchur(eqx.Module):
+class ChainSchur(AbstractLinearSolver):
     """Block-tridiagonal chain elimination + dense Schur complement of the border.
 
     Exact (a direct factorisation), jit/vmap/grad-able. Build it once per problem
@@ -354,6 +374,10 @@ class ChainSchur(eqx.Module):
     def solve_rhs(self, problem, system: ChainSystem, rhs):
         free = problem.free_mask()
         return self._solve_matrix(system, (rhs * free)[:, None])[:, 0] * free
+
+    def logdet(self, problem, system: ChainSystem):
+        """``log det H``: the chain's block-Cholesky diagonal plus the Schur complement's."""
+        return _chain_border_logdet(system.D, system.L, system.E, system.Hbb, self.unroll)
 
     def covariance_columns(self, problem, system: ChainSystem, cols):
         n, k = self.num_variables, cols.shape[0]

@@ -424,13 +424,13 @@ def measurement_chi2(tp: TeamProblem, values: Values, meas: TeamMeasurements):
     if len(tp.lm_rows) > 1:
         rows_by_kind["anchored_point"] = tp.lm_rows[1]
     for g in obs_groups:
-        e = g.errors(values.poses, values.points)
+        e = g.errors(values)
         w = jnp.einsum("kij,kj->ki", g.sqrt_info, e)
         rows = rows_by_kind[g.kind]
         lm[rows] = np.asarray(jnp.sum(w * w, -1))[:rows.size]  # padded groups are longer
     for g in tp.problem.groups:
         if g.kind == "rendezvous":
-            e = g.errors(values.poses, values.points)
+            e = g.errors(values)
             w = jnp.einsum("kij,kj->ki", g.sqrt_info, e)
             rd[tp.rdv_rows] = np.asarray(jnp.sum(w * w, -1))[:tp.rdv_rows.size]
     return lm, rd
@@ -458,15 +458,18 @@ def pad_problem(problem: Problem, values: Values, num_poses: int, num_points: in
         if extra < 0:
             raise ValueError(f"pad_problem: group {g.kind} has {g.size} factors > {k}")
         groups.append(F.FactorGroup(
-            kind=g.kind,
+            kind=g.spec,
             indices=tuple(jnp.concatenate([i, jnp.zeros(extra, i.dtype)]) for i in g.indices),
             measurement=jnp.concatenate([g.measurement, jnp.broadcast_to(g.measurement[:1], (extra,) + g.measurement.shape[1:])]),
             sqrt_info=jnp.concatenate([g.sqrt_info, jnp.broadcast_to(jnp.eye(g.dim), (extra, g.dim, g.dim))]),
-            weight=jnp.concatenate([g.weight, jnp.zeros(extra)])))
+            weight=jnp.concatenate([g.weight, jnp.zeros(extra)]),
+            robust=g.robust))
     fp = jnp.concatenate([problem.fixed_poses, jnp.ones(num_poses - problem.num_poses, bool)])
     fl = jnp.concatenate([problem.fixed_points, jnp.ones(num_points - problem.num_points, bool)])
-    padded = Problem(groups=tuple(groups), num_poses=num_poses, num_points=num_points,
-                     fixed_poses=fp, fixed_points=fl, gauge_note=problem.gauge_note)
+    lay = problem.layout
+    padded = Problem(groups=tuple(groups), layout=type(lay)(lay.types, (num_poses, num_points) + lay.counts[2:]),
+                     fixed=(fp, fl) + tuple(problem.fixed[2:]), gauge_note=problem.gauge_note)
     vals = Values(jnp.concatenate([values.poses, jnp.zeros((num_poses - problem.num_poses, 3))]),
-                  jnp.concatenate([values.points, jnp.zeros((num_points - problem.num_points, 2))]))
+                  jnp.concatenate([values.points, jnp.zeros((num_points - problem.num_points, 2))]),
+                  dict(values.extra))
     return padded, vals

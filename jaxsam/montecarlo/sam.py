@@ -31,7 +31,7 @@ from ..geometry import compose, rotation, transform_point
 from ..horizontal import factors as F
 from ..horizontal.linear import DenseCholesky
 from ..horizontal.problem import Problem, Values, make_problem
-from ..horizontal.solver import LevenbergMarquardt, _marginals, _solve
+from ..horizontal.solver import LevenbergMarquardt, marginal_covariances, solve
 
 __all__ = ["sam_problem", "mask_to_epoch", "dead_reckoning_init", "sam_at_epochs", "SamEstimate",
            "default_linear_solver", "epoch_grid"]
@@ -163,8 +163,8 @@ def sam_at_epochs(layout, trial, epochs, solver=None, keep_poses: bool = False,
 
     def one(t):
         p = mask_to_epoch(problem, layout, t)
-        sol = _solve(p, init, solver)
-        pc, lc = _marginals(p, sol.values, jnp.reshape(t, (1,)), jnp.arange(M), solver.linear_solver)
+        sol = solve(p, init, solver, adjoint=None)
+        pc, lc = marginal_covariances(p, sol.values, jnp.reshape(t, (1,)), jnp.arange(M), solver.linear_solver)
         return SamEstimate(sol.values.poses[t], pc[0], sol.values.points, lc, sol.cost,
                            sol.iterations, sol.status, sol.values.poses if keep_poses else None)
 

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 from ..geometry import compose
 from ..horizontal.csam import NoiseParams, joint_problem
-from ..horizontal.linear import DenseCholesky, DenseSystem, linearize
+from ..horizontal.linear import DenseCholesky, DenseSystem, linearize, logdet_spd
 from ..horizontal.problem import Problem, Values, cost
 from .implicit import first_stage_solver, implicit_solve
 
@@ -67,28 +67,6 @@ def log_normaliser(problem: Problem) -> jax.Array:
     return total
 
 
-@jax.custom_vjp
-def logdet_spd(H) -> jax.Array:
-    """``log det H`` of a symmetric positive definite ``(n, n)`` matrix, by Cholesky.
-
-    Reverse mode uses ``d log det H = tr(H^-1 dH)``: the cotangent of ``H`` is
-    ``H^-1`` from the forward's factor (two triangular solves against the identity),
-    cheaper than differentiating through the Cholesky factorisation.
-    """
-    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(H))))
-
-
-def _logdet_fwd(H):
-    L = jnp.linalg.cholesky(H)
-    return 2.0 * jnp.sum(jnp.log(jnp.diagonal(L))), L
-
-
-def _logdet_bwd(L, g):
-    # two triangular solves against the identity: half the time of L^-1 then L^-T L^-1 (GEMM)
-    return (g * jax.scipy.linalg.cho_solve((L, True), jnp.eye(L.shape[-1], dtype=L.dtype)),)
-
-
-logdet_spd.defvjp(_logdet_fwd, _logdet_bwd)
 
 
 def linear_logdet(problem: Problem, system, linear_solver=None) -> jax.Array:

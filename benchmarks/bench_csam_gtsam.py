@@ -66,9 +66,10 @@ def _register_gtsam_kinds():
     def g_bearing_range_pose(xa, xb, z):
         return g_bearing_range(xa, xb[:2], z)
 
-    F.KINDS.setdefault("gtsam_between", (g_between, (F.POSE, F.POSE), 3))
-    F.KINDS.setdefault("gtsam_bearing_range", (g_bearing_range, (F.POSE, F.POINT), 2))
-    F.KINDS.setdefault("gtsam_bearing_range_pose", (g_bearing_range_pose, (F.POSE, F.POSE), 2))
+    if "gtsam_between" not in F.KINDS:     # declared once, like any user factor
+        F.factor(F.Pose2, F.Pose2, dim=3, name="gtsam_between")(g_between)
+        F.factor(F.Pose2, F.Point2, dim=2, name="gtsam_bearing_range")(g_bearing_range)
+        F.factor(F.Pose2, F.Pose2, dim=2, name="gtsam_bearing_range_pose")(g_bearing_range_pose)
 
 
 # --- problems ------------------------------------------------------------------------

@@ -34,7 +34,7 @@ import numpy as np
 from .factors import FactorGroup
 from .variables import Point2, Pose2, Values, VariableType
 
-__all__ = ["Values", "Layout", "Problem", "make_problem", "stack_problems", "problem_batch_axes",
+__all__ = ["Values", "Layout", "Problem", "make_problem", "gauge_from_graph", "stack_problems", "problem_batch_axes",
            "cost", "residuals", "dof", "check_values"]
 
 
@@ -207,7 +207,7 @@ def _mask(fixed, n, name):
     return m
 
 
-def _read_gauge(layout: Layout, groups, masks):
+def gauge_from_graph(layout: Layout, groups, masks):
     """Fix one pose per prior-free connected component and every untouched free variable.
 
     Returns ``(masks, notes)`` (NumPy); see the module docstring for the rule.
@@ -324,7 +324,7 @@ def make_problem(num_poses: int = 0, num_points: int = 0, groups=(), *, fixed_po
     note = ""
     if gauge == "auto":
         if concrete:
-            masks, notes = _read_gauge(layout, groups, masks)
+            masks, notes = gauge_from_graph(layout, groups, masks)
         else:   # traced index arrays (a problem built inside jit): the simple rule
             notes = []
             if not any(g.is_prior for g in groups) and not any(m.any() for m in masks) and num_poses > 0:

@@ -1,0 +1,12 @@
+# The Ceres peer driver of benchmarks/bench_peers.py (issue 18): built by build.sh.
+cmake_minimum_required(VERSION 3.16)
+project(jaxsam_peers CXX)
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+find_package(Ceres REQUIRED)
+add_executable(ceres_g2o ceres_g2o.cc)
+target_link_libraries(ceres_g2o PRIVATE Ceres::ceres)
+target_compile_options(ceres_g2o PRIVATE -O3 -DNDEBUG)

@@ -22,7 +22,7 @@
 // Prints one JSON line: file, solve_s (wall time of ceres::Solve only, excluding reading
 // and building), build_s, iterations (Ceres's successful+unsuccessful steps), initial and
 // final cost as chi2 = sum of squared whitened residuals = 2 x Ceres's 0.5-scaled cost,
-// termination, peak RSS (MB, getrusage).
+// termination, peak RSS (MB, VmHWM).
 #include <ceres/ceres.h>
 #include <sys/resource.h>
 
@@ -128,7 +128,16 @@ struct XyResidual {
   double z_[2], W_[4];
 };
 
+// Peak resident set of this program: VmHWM of /proc/self/status (reset by exec, unlike
+// getrusage's ru_maxrss, which keeps the forking parent's peak); ru_maxrss elsewhere.
 long PeakRssKb() {
+  std::ifstream st("/proc/self/status");
+  std::string key;
+  long kb;
+  while (st >> key) {
+    if (key == "VmHWM:" && st >> kb) return kb;
+    st.ignore(1 << 20, '\n');
+  }
   struct rusage ru;
   getrusage(RUSAGE_SELF, &ru);
   return ru.ru_maxrss;

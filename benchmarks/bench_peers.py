@@ -237,6 +237,7 @@ def worker_symforce(path, out, max_iters) -> dict:
     from symforce.values import Values
 
     cc_sym.set_log_level("warning")
+    globals()["sf"] = sf  # SymForce reads the residuals' (string, PEP 563) annotations here
 
     def between(xi: sf.Pose2, xj: sf.Pose2, z: sf.Pose2, W: sf.Matrix33) -> sf.V3:
         d = z.inverse() * (xi.inverse() * xj)
@@ -430,6 +431,11 @@ def bench_file(path, args, tmp) -> list[dict]:
                            status=j.get("termination", j.get("status")))
             poses, points = read_vertices(out)
             row["chi2"] = chi2(g, poses, points)
+            if name != "gtsam":  # its own cost is g2o's: the evaluator must agree with it
+                row["own_vs_here"] = (row["own_final_cost"] - row["chi2"]) / row["chi2"]
+                if abs(row["own_vs_here"]) > 1e-9:
+                    print(f"   {name}: WARNING: its own final cost {row['own_final_cost']:.12g} "
+                          f"!= g2o chi2 here {row['chi2']:.12g}", flush=True)
         except Exception as e:  # noqa: BLE001 - a failed peer is reported, not fatal
             row["error"] = str(e)
             print(f"   {name}: FAILED: {e}", flush=True)
@@ -465,19 +471,22 @@ def print_table(rows, la0, la1, cpu, args):
           f"jaxsam args: {args.jaxsam_args or '(none)'}")
     print("(solve s: the solve alone, no file reading; ratio: solve s / fastest of Ceres, GTSAM, "
           "SymForce; final cost: g2o chi2 at the returned values, evaluated here; rel: relative "
-          "to jaxsam's chi2; compile s: jaxsam AOT compile, SymForce codegen)\n")
-    print("| file | solver | solve s | ratio | iterations | final cost (g2o chi2) | rel | compile s | peak RSS MB |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "to jaxsam's chi2; own final cost: the solver's own objective (GTSAM: Logmap between "
+          "factors and bearing-range, not g2o's); compile s: jaxsam AOT compile, SymForce "
+          "codegen + optimizer set-up)\n")
+    print("| file | solver | solve s | ratio | iterations | final cost (g2o chi2) | rel | own final cost "
+          "| compile s | peak RSS MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if "chi2" not in r:
             why = r.get("skipped") or r.get("error", "")
-            print(f"| {r['file']} | {r['solver']} | - | - | - | {why[:90]} | - | - | - |")
+            print(f"| {r['file']} | {r['solver']} | - | - | - | {why[:90]} | - | - | - | - |")
             continue
         comp = f"{r['compile_s']:.2f}" if r.get("compile_s") is not None else "-"
         rel = f"{r['rel_chi2_diff']:+.1e}" if "rel_chi2_diff" in r else "-"
         ratio = f"{r['ratio_to_fastest_peer']:.2f}x" if "ratio_to_fastest_peer" in r else "-"
         print(f"| {r['file']} | {r['solver']} | {r['solve_s']:.4f} | {ratio} | {r['iterations']} | "
-              f"{r['chi2']:.10g} | {rel} | {comp} | {r['peak_rss_mb']:.0f} |")
+              f"{r['chi2']:.10g} | {rel} | {r['own_final_cost']:.10g} | {comp} | {r['peak_rss_mb']:.0f} |")
     print()
     for f in dict.fromkeys(r["file"] for r in rows):
         ok = [r for r in rows if r["file"] == f and "rel_chi2_diff" in r and r["solver"] != r["ref"]]

@@ -465,13 +465,21 @@ def bench_file(path, args, tmp) -> list[dict]:
     return rows
 
 
+def _git_rev():
+    try:
+        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+                              capture_output=True, text=True, timeout=10).stdout.strip() or "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
+
+
 def print_table(rows, la0, la1, cpu, args):
     print(f"\nPeers on the same files and starts; load average {la0} at start, {la1} at end "
           f"(1/5/15 min); CPU {cpu}, {os.cpu_count()} cores; max iterations {args.max_iters}; "
-          f"jaxsam args: {args.jaxsam_args or '(none)'}")
+          f"jaxsam {_git_rev()}, args: {args.jaxsam_args or '(none)'}")
     print("(solve s: the solve alone, no file reading; ratio: solve s / fastest of Ceres, GTSAM, "
           "SymForce; final cost: g2o chi2 at the returned values, evaluated here; rel: relative "
-          "to jaxsam's chi2; own final cost: the solver's own objective (GTSAM: Logmap between "
+          "to jaxsam's (without jaxsam: Ceres's) chi2; own final cost: the solver's own objective (GTSAM: Logmap between "
           "factors and bearing-range, not g2o's); compile s: jaxsam AOT compile, SymForce "
           "codegen + optimizer set-up)\n")
     print("| file | solver | solve s | ratio | iterations | final cost (g2o chi2) | rel | own final cost "
@@ -500,7 +508,11 @@ def print_table(rows, la0, la1, cpu, args):
               f"{worst['ref']}: {worst['solver']} {worst['rel_chi2_diff']:+.2e}; tolerance "
               f"{AGREE_RTOL:g}); same-cost solvers (not GTSAM) "
               f"{'agree' if agree_exact else 'DIFFER'}"
-              + "".join(f"; {r['solver']} {r['rel_chi2_diff']:+.2e}" for r in ok))
+              + "".join(f"; {r['solver']} {r['rel_chi2_diff']:+.2e}" for r in ok)
+              + "".join(f"; GTSAM's own final cost vs {r['ref']}'s chi2 "
+                        f"{(r['own_final_cost'] - ref_chi2) / ref_chi2:+.2e} (its own cost function)"
+                        for r in ok if r["solver"] == "gtsam"
+                        for ref_chi2 in [r["chi2"] / (1 + r["rel_chi2_diff"])]))
 
 
 def main(argv=None) -> int:

@@ -413,6 +413,8 @@ def bench_file(path, args, tmp) -> list[dict]:
         rc, so, se, rss, wall = run_child(cmd, args.timeout, env)
         row.update(peak_rss_mb=rss, process_wall_s=wall)
         try:
+            if rc and wall >= args.timeout:
+                raise RuntimeError(f"timed out after {wall:.0f} s (--timeout {args.timeout:g})")
             if rc:
                 raise RuntimeError(f"exit {rc}: {se.strip()[-800:]}")
             if name == "jaxsam":

@@ -445,7 +445,7 @@ def bench_file(path, args, tmp) -> list[dict]:
             continue
         print(f"   {name}: solve {row['solve_s']:.4f} s, {row['iterations']} it, chi2 "
               f"{row['chi2']:.10g} (own cost {row['own_initial_cost']:.6g} -> "
-              f"{row['own_final_cost']:.10g}), peak RSS {rss:.0f} MB, process {wall:.1f} s",
+              f"{row['own_final_cost']:.10g}), peak RSS {row['peak_rss_mb']:.0f} MB, process {wall:.1f} s",
               flush=True)
         rows.append(row)
     if "ceres" in args.solvers and init_note == "odometry":

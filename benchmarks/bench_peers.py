@@ -475,10 +475,10 @@ def _git_rev():
         return "?"
 
 
-def print_table(rows, la0, la1, cpu, args):
+def print_table(rows, la0, la1, cpu, args, rev="?"):
     print(f"\nPeers on the same files and starts; load average {la0} at start, {la1} at end "
           f"(1/5/15 min); CPU {cpu}, {os.cpu_count()} cores; max iterations {args.max_iters}; "
-          f"jaxsam {_git_rev()}, args: {args.jaxsam_args or '(none)'}")
+          f"jaxsam {rev}, args: {args.jaxsam_args or '(none)'}")
     print("(solve s: the solve alone, no file reading; ratio: solve s / fastest of Ceres, GTSAM, "
           "SymForce; final cost: g2o chi2 at the returned values, evaluated here; rel: relative "
           "to jaxsam's (without jaxsam: Ceres's) chi2; own final cost: the solver's own objective (GTSAM: Logmap between "
@@ -551,6 +551,7 @@ def main(argv=None) -> int:
         args.solvers.remove("ceres")
     names = args.files or list(DEFAULT)
     la0, cpu = _load_cpu()
+    rev = _git_rev()  # at the start: the revision that runs
     rows = []
     with tempfile.TemporaryDirectory(prefix="jaxsam-peers-") as td:
         tmp = Path(args.keep) if args.keep else Path(td)
@@ -569,9 +570,10 @@ def main(argv=None) -> int:
                 continue
             rows += bench_file(path, args, tmp)
     la1, _ = _load_cpu()
-    print_table(rows, la0, la1, cpu, args)
+    print_table(rows, la0, la1, cpu, args, rev)
     if args.json:
         Path(args.json).write_text(json.dumps({"load_start": la0, "load_end": la1, "cpu": cpu,
+                                               "jaxsam_rev": rev,
                                                "jaxsam_args": args.jaxsam_args, "rows": rows},
                                               indent=2) + "\n")
     return 0

@@ -119,13 +119,55 @@ def _bisect(sub):
     if top < 2:
         return None
     cum = np.cumsum(np.bincount(lev, minlength=top + 1))
-    ell = int(np.clip(np.searchsorted(cum, m / 2.0), 1, top - 1))
-    cand = lev == ell
-    touches = (sub @ (lev == ell + 1).astype(np.float64)) > 0
-    sep = cand & touches
-    a = (lev < ell) | (cand & ~sep)
-    b = lev > ell
+    mid = int(np.clip(np.searchsorted(cum, m / 2.0), 0, top - 1))
+    best = None
+    for ell in range(max(0, mid - 2), min(top - 1, mid + 2) + 1):
+        # edge cut between levels <= ell and > ell; its smallest vertex cover is the separator
+        sep = _min_cover(sub, lev <= ell)
+        na = int(np.sum((lev <= ell) & ~sep))
+        nb = m - na - int(sep.sum())
+        if na == 0 or nb == 0:
+            continue
+        score = sep.sum() * (1.0 + 2.0 * abs(na - nb) / m)     # small and balanced
+        if best is None or score < best[0]:
+            best = (score, ell, sep)
+    if best is None:
+        return None
+    _, ell, sep = best
+    a = (lev <= ell) & ~sep
+    b = (lev > ell) & ~sep
     return np.nonzero(a)[0], np.nonzero(sep)[0], np.nonzero(b)[0]
+
+
+def _min_cover(sub, left):
+    """Smallest vertex cover of the edges of ``sub`` between ``left`` and ``~left`` (König)."""
+    m = sub.shape[0]
+    right = ~left
+    bl = np.nonzero(left & ((sub @ right.astype(np.float64)) > 0))[0]
+    br = np.nonzero(right & ((sub @ left.astype(np.float64)) > 0))[0]
+    sep = np.zeros(m, bool)
+    if bl.size == 0:
+        return sep
+    B = sub[bl][:, br].tocsr()
+    match = csgraph.maximum_bipartite_matching(B, perm_type="column")   # row -> column or -1
+    rmatch = np.full(br.size, -1)
+    rmatch[match[match >= 0]] = np.nonzero(match >= 0)[0]
+    zl = match < 0                                   # reachable left rows (alternating paths)
+    zr = np.zeros(br.size, bool)
+    front = zl.copy()
+    while front.any():
+        reach = (B.T @ front.astype(np.float64)) > 0
+        newr = reach & ~zr
+        zr |= newr
+        nl = rmatch[newr]
+        nl = nl[nl >= 0]
+        front = np.zeros(bl.size, bool)
+        front[nl] = True
+        front &= ~zl
+        zl |= front
+    sep[bl[~zl]] = True
+    sep[br[zr]] = True
+    return sep
 
 
 def _dissect(A, leaf_size):
@@ -338,8 +380,8 @@ class SparseCholesky(eqx.Module):
         maps, gc, sizes = [], [], []
         for g, cols in zip(problem.groups, gcols):
             idx = target(cols[:, :, None] + 0 * cols[:, None, :], cols[:, None, :] + 0 * cols[:, :, None])
-            maps.append(jnp.asarray(idx.astype(np.int32)))
-            gc.append(jnp.asarray(cols.astype(np.int32)))
+            maps.append(jax.device_put(idx.astype(np.int32)))
+            gc.append(jax.device_put(cols.astype(np.int32)))
             sizes.append((g.kind, cols.shape[0]))
         diag = off[sn] + loc * c[sn] + loc
         # buckets: by level, then padded shape
@@ -368,8 +410,8 @@ class SparseCholesky(eqx.Module):
                     if rs:
                         rr = st.rows[s]
                         uidx[q, :rs, :rs] = target(rr[:, None] + 0 * rr[None, :], rr[None, :] + 0 * rr[:, None])
-                buckets.append(_Bucket(*(jnp.asarray(x.astype(np.int32)) for x in (gidx, uidx, colv, rowv)),
-                                       jnp.asarray(pad)))
+                buckets.append(_Bucket(*(jax.device_put(x.astype(np.int32)) for x in (gidx, uidx, colv, rowv)),
+                                       jax.device_put(pad)))
         self.num_variables = n
         self.group_sizes = tuple(sizes)
         self.num_supernodes = S
@@ -378,7 +420,7 @@ class SparseCholesky(eqx.Module):
         self.leaf_size = int(leaf_size)
         self.buf_size = TRASH + 1
         self.maps, self.gcols = tuple(maps), tuple(gc)
-        self.diag_index = jnp.asarray(diag.astype(np.int32))
+        self.diag_index = jax.device_put(diag.astype(np.int32))
         self.buckets = tuple(buckets)
 
     # -- checks and assembly -------------------------------------------------------------
@@ -412,8 +454,8 @@ class SparseCholesky(eqx.Module):
             C = b.gidx.shape[-1]
             P = buf[b.gidx]
             A11 = P[:, :C, :]
-            A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - jnp.eye(C, dtype=buf.dtype)) \
-                + b.pad[:, :, None] * jnp.eye(C, dtype=buf.dtype)
+            eye = jnp.eye(C, dtype=buf.dtype)[None]
+            A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - eye) + b.pad[:, :, None] * eye
             L11 = jnp.linalg.cholesky(A11)
             L21 = None
             if b.uidx.shape[-1]:

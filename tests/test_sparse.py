@@ -1,0 +1,185 @@
+"""The sparse direct solve (SparseCholesky) reproduces the dense Cholesky path."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsam.geometry import between, wrap_angle
+from jaxsam.horizontal import factors as F
+from jaxsam.horizontal.csam import joint_problem
+from jaxsam.horizontal.linear import DenseCholesky, linearize
+from jaxsam.horizontal.problem import Values, cost, make_problem, stack_problems
+from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve, solve_batch
+from jaxsam.horizontal.sparse import SparseCholesky, sparse_structure
+from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
+from jaxsam.tuning.losses import logdet_spd
+
+DENSE = DenseCholesky()
+
+
+def _loop_graph(N=60, seed=0):
+    """A pose graph with odometry, several loop closures and a prior, no points."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 4 * np.pi, N, endpoint=False)
+    truth = np.stack([(3 + 0.02 * np.arange(N)) * np.cos(t), (3 + 0.02 * np.arange(N)) * np.sin(t),
+                      t + np.pi / 2], 1)
+    i = np.concatenate([np.arange(N - 1), [0, 5, 10, 30, 2, 12, 20]])
+    j = np.concatenate([np.arange(1, N), [N - 1, 25, 35, 38, N // 2 + 2, N // 2 + 12, N - 10]])
+    z = np.asarray(between(jnp.asarray(truth[i]), jnp.asarray(truth[j]))) + \
+        rng.normal(0, [0.02, 0.02, 0.01], (i.size, 3))
+    groups = [F.between_factors(i, j, z, covariance=np.diag([0.02, 0.02, 0.01]) ** 2),
+              F.prior_factors([0], truth[:1], covariance=np.diag([0.1, 0.1, 0.05]) ** 2)]
+    p = make_problem(N, 0, groups)
+    init = truth + rng.normal(0, [0.2, 0.2, 0.05], truth.shape)
+    init[:, 2] = np.asarray(wrap_angle(jnp.asarray(init[:, 2])))
+    return p, Values(jnp.asarray(init), jnp.zeros((0, 2)))
+
+
+@pytest.fixture(scope="module")
+def csam():
+    sc = Scenario(num_steps=24)
+    layout = make_layout(sc)
+    cps = [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(3)]
+    return sc, cps, SparseCholesky(cps[0].problem, leaf_size=4)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    p, v = _loop_graph()
+    return p, v, SparseCholesky(p, leaf_size=4)
+
+
+@pytest.fixture(scope="module", params=["loop", "csam"])
+def case(request, csam, loop):
+    if request.param == "loop":
+        p, v, ls = loop
+    else:
+        p, v, ls = csam[1][0].problem, csam[1][0].init, csam[2]
+    lin = linearize(p, v)
+    return p, v, ls, DENSE.build(p, lin), ls.build(p, lin)
+
+
+def _close(a, b, tol=1e-10):
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_allclose(a, b, rtol=tol, atol=tol * float(np.max(np.abs(b))))
+
+
+def test_structure_is_a_permutation_with_fill(case):
+    p, _, ls, _, _ = case
+    st, _ = sparse_structure(p, leaf_size=4)
+    np.testing.assert_array_equal(np.sort(st.perm), np.arange(p.num_variables))
+    assert ls.height >= 2 and ls.num_supernodes > 2       # a real tree, not one dense block
+    assert ls.nnz < p.num_variables * (p.num_variables + 1) // 2
+
+
+@pytest.mark.parametrize("damping", [0.0, 1e-3, 10.0])
+def test_step_matches_dense(case, damping):
+    p, _, ls, sd, ss = case
+    _close(ls.solve(p, ss, damping), DENSE.solve(p, sd, damping))
+    _close(ss.g, sd.g)
+    _close(ss.diag, jnp.diag(sd.H))
+
+
+def test_solve_rhs_logdet_marginals_match_dense(case):
+    p, _, ls, sd, ss = case
+    rhs = jax.random.normal(jax.random.PRNGKey(3), (p.num_variables,))
+    _close(ls.solve_rhs(p, ss, rhs), DENSE.solve_rhs(p, sd, rhs))
+    ld = float(logdet_spd(sd.H))
+    assert abs(float(ls.logdet(p, ss)) - ld) <= 1e-10 * abs(ld)
+    cols = jnp.array([0, 3, 4, 5, 3 * (p.num_poses - 1) + 2, p.num_variables - 2, p.num_variables - 1])
+    _close(ls.covariance_columns(p, ss, cols), DENSE.covariance_columns(p, sd, cols))
+    blocks = 3 * jnp.array([1, p.num_poses // 2, p.num_poses - 1])[:, None] + jnp.arange(3)[None, :]
+    Cb = ls.covariance_blocks(p, ss, blocks)
+    Cd = DENSE.covariance_columns(p, sd, blocks.reshape(-1)).reshape(p.num_variables, 3, 3)
+    _close(Cb, jnp.stack([Cd[blocks[i], i] for i in range(3)]))
+
+
+def test_fixed_variables_give_zero(csam):
+    _, cps, ls = csam
+    p, v = cps[0].problem, cps[0].init
+    fixed = np.nonzero(np.asarray(p.free_mask()) == 0)[0]
+    assert fixed.size
+    ss = ls.build(p, linearize(p, v))
+    assert float(jnp.max(jnp.abs(ls.solve(p, ss, 1e-3)[fixed]))) == 0.0
+    assert float(jnp.max(jnp.abs(ls.covariance_columns(p, ss, jnp.asarray(fixed[:3]))))) == 0.0
+
+
+def test_vmap_over_stacked_batch_matches_dense(csam):
+    _, cps, ls = csam
+    stacked = stack_problems([c.problem for c in cps])
+    from jaxsam.horizontal.problem import problem_batch_axes
+    poses = jnp.stack([c.init.poses for c in cps])
+    points = jnp.stack([c.init.points for c in cps])
+
+    def one(solver, p, q, l):
+        s = solver.build(p, linearize(p, Values(q, l)))
+        return solver.solve(p, s, 1e-3), solver.logdet(p, s) if hasattr(solver, "logdet") else logdet_spd(s.H)
+
+    axes = problem_batch_axes(stacked)
+    steps, lds = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(axes, 0, 0)))(stacked, poses, points)
+    for k, c in enumerate(cps):
+        d, ldd = one(DENSE, c.problem, c.init.poses, c.init.points)
+        _close(steps[k], d)
+        assert abs(float(lds[k]) - float(ldd)) <= 1e-10 * abs(float(ldd))
+
+
+def _with_group(p, gi, measurement=None, sqrt_info=None):
+    g = p.groups[gi]
+    if measurement is not None:
+        p = eqx.tree_at(lambda q: q.groups[gi].measurement, p, measurement)
+    if sqrt_info is not None:
+        p = eqx.tree_at(lambda q: q.groups[gi].sqrt_info, p, sqrt_info)
+    return p
+
+
+def test_grad_of_step_and_logdet_matches_dense(csam):
+    _, cps, ls = csam
+    p, v = cps[2].problem, cps[2].init
+    w = jax.random.normal(jax.random.PRNGKey(5), (p.num_variables,))
+    gi = max(range(len(p.groups)), key=lambda i: p.groups[i].size)   # the largest group
+    z0, S0 = p.groups[gi].measurement, p.groups[gi].sqrt_info
+
+    def f(solver, z, S):
+        q = _with_group(p, gi, z, S)
+        s = solver.build(q, linearize(q, v))
+        ld = solver.logdet(q, s) if solver is ls else logdet_spd(s.H)
+        return jnp.sum(w * solver.solve(q, s, 1e-2)) + 0.01 * ld
+
+    gd = jax.jit(jax.grad(lambda z, S: f(DENSE, z, S), argnums=(0, 1)))(z0, S0)
+    gs = jax.jit(jax.grad(lambda z, S: f(ls, z, S), argnums=(0, 1)))(z0, S0)
+    for a, b in zip(gs, gd):
+        assert float(jnp.max(jnp.abs(b))) > 0
+        _close(a, b, 1e-9)
+
+
+@pytest.mark.parametrize("which", ["loop", "csam"])
+def test_lm_solve_reaches_dense_cost(which, csam, loop):
+    if which == "loop":
+        p, v, ls = loop
+    else:
+        p, v, ls = csam[1][1].problem, csam[1][1].init, SparseCholesky(csam[1][1].problem)
+    lm = dict(rtol=1e-14, atol=1e-14)
+    sd = solve(p, v, LevenbergMarquardt(**lm))
+    ss = solve(p, v, LevenbergMarquardt(**lm, linear_solver=ls))
+    assert int(ss.status) == 0
+    assert float(sd.cost) < 0.5 * float(cost(p, v))
+    assert abs(float(ss.cost) - float(sd.cost)) <= 1e-9 * float(sd.cost)
+    np.testing.assert_allclose(ss.values.poses, sd.values.poses, atol=1e-7)
+
+
+def test_marginal_covariances_through_solver(csam):
+    sc, cps, ls = csam
+    p, v = cps[0].problem, cps[0].init
+    ids = [1, sc.num_steps + 3, 2 * sc.num_steps + 1]
+    pd, ld = marginal_covariances(p, v, poses=ids, points=[0, 2])
+    ps, lt = marginal_covariances(p, v, poses=ids, points=[0, 2], linear_solver=ls)
+    _close(ps, pd)
+    _close(lt, ld)
+
+
+def test_wrong_structure_is_rejected(csam, loop):
+    p, v, _ = loop
+    with pytest.raises(ValueError, match="SparseCholesky: built for"):
+        csam[2].build(p, linearize(p, v))

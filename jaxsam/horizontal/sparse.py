@@ -62,11 +62,47 @@ _SIZES = np.array([1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 
                    1024, 1536, 2048, 3072, 4096, 6144, 8192, 12288, 16384])
 
 
+def _panel_cost(C, R):
+    """Work of one padded panel (flops + entries moved), for grouping."""
+    return C ** 3 / 3.0 + R * C * C + R * R * C + 4.0 * (C + R) * C
+
+
+def _group_level(at, c, r, slack):
+    """Split the supernodes ``at`` of one level into groups sharing one padded shape.
+
+    Greedy, largest first: a supernode joins the current group while the group's padded
+    work stays within 1.5 times its members' own (padded) work plus ``slack`` (the fixed cost
+    of one more batched step, in flop-equivalents); otherwise it opens a new group.
+    """
+    order = at[np.lexsort((-r[at], -c[at]))]
+    groups, cur = [], []
+    for s in order:
+        cs, rs = _bucket(int(c[s])), _bucket(int(r[s]))
+        own = _panel_cost(cs, rs)
+        if cur:
+            C2, R2 = max(C, cs), max(R, rs)
+            if (len(cur) + 1) * _panel_cost(C2, R2) <= 1.5 * (tot + own) + slack:
+                cur.append(s)
+                C, R, tot = C2, R2, tot + own
+                continue
+            groups.append(np.array(cur))
+        cur, C, R, tot = [s], cs, rs, own
+    if cur:
+        groups.append(np.array(cur))
+    return groups
+
+
 def _bucket(x):
-    if x == 0:
-        return 0
-    i = int(np.searchsorted(_SIZES, x))
-    return int(_SIZES[i]) if i < _SIZES.size else int(x)
+    """Padded size of a panel dimension: exact up to 4, then 6, 8, 12, 16, multiples of 8 up to
+    64, of 32 above (padding waste at most ~1.3x per dimension)."""
+    x = int(x)
+    if x <= 4:
+        return x
+    if x <= 16:
+        return int(_SIZES[np.searchsorted(_SIZES, x)])
+    if x <= 64:
+        return -(-x // 8) * 8
+    return -(-x // 32) * 32
 
 
 # --- symbolic analysis (NumPy, outside jit) ------------------------------------------------
@@ -121,7 +157,7 @@ def _bisect(sub):
     cum = np.cumsum(np.bincount(lev, minlength=top + 1))
     mid = int(np.clip(np.searchsorted(cum, m / 2.0), 0, top - 1))
     best = None
-    for ell in range(max(0, mid - 2), min(top - 1, mid + 2) + 1):
+    for ell in range(max(0, mid - 1), min(top - 1, mid + 1) + 1):
         # edge cut between levels <= ell and > ell; its smallest vertex cover is the separator
         sep = _min_cover(sub, lev <= ell)
         na = int(np.sum((lev <= ell) & ~sep))
@@ -148,7 +184,7 @@ def _min_cover(sub, left):
     sep = np.zeros(m, bool)
     if bl.size == 0:
         return sep
-    B = sub[bl][:, br].tocsr()
+    B = _submatrix(sub, bl, br)
     match = csgraph.maximum_bipartite_matching(B, perm_type="column")   # row -> column or -1
     rmatch = np.full(br.size, -1)
     rmatch[match[match >= 0]] = np.nonzero(match >= 0)[0]
@@ -170,6 +206,22 @@ def _min_cover(sub, left):
     return sep
 
 
+def _submatrix(S, rows, cols):
+    """``S[rows][:, cols]`` for a CSR pattern ``S`` (NumPy, without scipy's fancy indexing)."""
+    ip, ix = S.indptr, S.indices
+    cnt = ip[rows + 1] - ip[rows]
+    tot = int(cnt.sum())
+    first = np.cumsum(cnt) - cnt
+    at = np.repeat(ip[rows] - first, cnt) + np.arange(tot)
+    lc = np.full(S.shape[1], -1, np.int64)
+    lc[cols] = np.arange(cols.size)
+    c = lc[ix[at]]
+    keep = c >= 0
+    r = np.repeat(np.arange(rows.size), cnt)[keep]
+    indptr = np.concatenate([[0], np.cumsum(np.bincount(r, minlength=rows.size))])
+    return sp.csr_matrix((np.ones(r.size), c[keep], indptr), shape=(rows.size, cols.size))
+
+
 def _dissect(A, leaf_size):
     """Nested-dissection tree of ``A``: nodes ``(vertices, children)`` in postorder."""
     nodes = []
@@ -178,7 +230,7 @@ def _dissect(A, leaf_size):
         if vs.size <= leaf_size:
             nodes.append((vs, []))
             return len(nodes) - 1
-        sub = A[vs][:, vs].tocsr()
+        sub = _submatrix(A, vs, vs)
         ncomp, lab = csgraph.connected_components(sub, directed=False)
         parts = None
         if ncomp > 1:
@@ -336,7 +388,7 @@ class SparseCholesky(eqx.Module):
     diag_index: jax.Array  # (n,) buffer index of each variable's diagonal
     buckets: tuple         # _Bucket, in schedule order (by level)
 
-    def __init__(self, problem, *, leaf_size: int = 8):
+    def __init__(self, problem, *, leaf_size: int = 8, merge_slack: float = 2e5):
         st, gcols = sparse_structure(problem, leaf_size)
         n = problem.num_variables
         S = len(st.cols)
@@ -385,14 +437,11 @@ class SparseCholesky(eqx.Module):
             sizes.append((g.kind, cols.shape[0]))
         diag = off[sn] + loc * c[sn] + loc
         # buckets: by level, then padded shape
-        Cp = np.array([_bucket(x) for x in c], np.int64)
-        Rp = np.array([_bucket(x) for x in r], np.int64)
         buckets = []
         for lev in np.unique(st.level):
             at = np.nonzero(st.level == lev)[0]
-            shapes = sorted(set(zip(Cp[at], Rp[at])))
-            for C, R in shapes:
-                ss = at[(Cp[at] == C) & (Rp[at] == R)]
+            for ss in _group_level(at, c, r, merge_slack):
+                C, R = _bucket(int(c[ss].max())), _bucket(int(r[ss].max()))
                 nb = ss.size
                 gidx = np.full((nb, C + R, C), ZERO, np.int64)
                 uidx = np.full((nb, R, R), TRASH, np.int64)

@@ -1,0 +1,96 @@
+"""Choose the linear solver of the Gauss-Newton / LM step from the problem's structure.
+
+:func:`choose_linear_solver` estimates, for each candidate, the time of one step (one
+factorisation and solve, or one CG solve) from flop and memory-traffic counts of the
+structure, with per-kernel rates calibrated on this project's 2-core CPU (benchmarks/README.md,
+"Sparse direct solver"), and returns the cheapest solver object:
+
+- :class:`~jaxsam.horizontal.linear.DenseCholesky`: ``n^3 / 3`` flops, ``n^2`` memory;
+- :class:`~jaxsam.horizontal.structured.ChainSchur`: ``3 S b^2 + b^3 / 3`` flops for ``S``
+  chain poses and ``b`` border scalars, plus a sequential scan of ``S`` steps;
+- :class:`~jaxsam.horizontal.sparse.SparseCholesky`: its symbolic analysis's flops and
+  ``nnz(L)``, plus a fixed cost per batched step of its schedule;
+- :class:`~jaxsam.horizontal.iterative.BlockJacobiPCG`: ``~ ITERATIONS`` CG iterations of one
+  pass over the Jacobian blocks (loop-closure graphs need hundreds near the optimum).
+
+The structures are computed with NumPy (the ChainSchur and SparseCholesky objects built here
+are the ones returned, so nothing is analysed twice). Memory caps rule a candidate out
+(``max_bytes``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from .iterative import BlockJacobiPCG
+from .linear import DenseCholesky
+from .sparse import SparseCholesky
+from .structured import ChainSchur
+
+__all__ = ["choose_linear_solver", "solver_costs", "SolverCost"]
+
+# calibrated rates (seconds), 2-core x86 CPU, XLA CPU backend, float64; see benchmarks/README.md
+DENSE_RATE = 8e9         # flop/s of LAPACK potrf + potrs at n ~ 1000-3000
+DENSE_ASSEMBLY = 2e-9    # s per entry of the dense n x n matrix (zeros, scatter, diag ops)
+SCAN_STEP = 4e-6         # s per ChainSchur scan step (two sweeps)
+CHAIN_RATE = 4e9         # flop/s of the Schur complement GEMM + Cholesky
+SPARSE_RATE = 1.5e9      # flop/s of batched small-panel LAPACK kernels
+SPARSE_STEP = 6e-5       # s per bucket (factor step + two solve steps: gathers, kernels, scatters)
+SPARSE_ENTRY = 4e-9      # s per stored / scattered factor entry
+PCG_ITERATIONS = 150     # CG iterations per LM step on loop-closure graphs (measured 50-1000)
+PCG_ENTRY = 3e-9         # s per Jacobian-block entry per CG iteration (two passes)
+PCG_STEP = 3e-5          # s per CG iteration overhead
+DENSE_MAX = 4000         # never dense above this many variables (memory, compile)
+
+
+class SolverCost(NamedTuple):
+    """Estimated cost of one LM step with one linear solver."""
+
+    name: str
+    seconds: float
+    flops: float
+    bytes: float
+    solver: object
+
+
+def _jac_entries(problem) -> float:
+    tot = 0.0
+    for g in problem.groups:
+        D = sum(3 if s == "pose" else 2 for s in g.slots)
+        tot += g.size * g.dim * D
+    return tot
+
+
+def solver_costs(problem, *, candidates=("dense", "chain", "sparse", "pcg")) -> list:
+    """Estimated per-step cost of each candidate (a list of :class:`SolverCost`, cheapest first)."""
+    n = problem.num_variables
+    out = []
+    if "dense" in candidates and n <= DENSE_MAX:
+        fl = n ** 3 / 3.0 + 2.0 * n ** 2
+        out.append(SolverCost("dense", fl / DENSE_RATE + DENSE_ASSEMBLY * n ** 2, fl, 8.0 * n * n,
+                              DenseCholesky()))
+    if "chain" in candidates:
+        ls = ChainSchur(problem)
+        S, b = ls.num_chain, ls.num_border
+        fl = 3.0 * S * b * b + b ** 3 / 3.0
+        out.append(SolverCost("chain", fl / CHAIN_RATE + SCAN_STEP * S, fl, 8.0 * (3 * S * b + b * b + 18 * S), ls))
+    if "sparse" in candidates:
+        ls = SparseCholesky(problem)
+        entries = float(ls.buf_size + sum(int(b.uidx.size) + int(b.gidx.size) for b in ls.buckets))
+        t = ls.flops / SPARSE_RATE + SPARSE_STEP * len(ls.buckets) + SPARSE_ENTRY * entries
+        out.append(SolverCost("sparse", t, ls.flops, 8.0 * entries, ls))
+    if "pcg" in candidates:
+        e = _jac_entries(problem)
+        t = PCG_ITERATIONS * (PCG_ENTRY * e + PCG_STEP)
+        out.append(SolverCost("pcg", t, PCG_ITERATIONS * 4.0 * e, 8.0 * (e + 10 * n), BlockJacobiPCG()))
+    return sorted(out, key=lambda c: c.seconds)
+
+
+def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense", "chain", "sparse", "pcg")):
+    """The linear solver with the smallest estimated step time whose memory fits ``max_bytes``."""
+    costs = [c for c in solver_costs(problem, candidates=candidates) if c.bytes <= max_bytes]
+    if not costs:
+        return BlockJacobiPCG()
+    return costs[0].solver

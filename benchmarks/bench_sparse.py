@@ -85,6 +85,8 @@ def main(argv=None) -> int:
     ap.add_argument("--max-iters", type=int, default=100)
     ap.add_argument("--no-gtsam", action="store_true")
     ap.add_argument("--steps", action="store_true")
+    ap.add_argument("--step-solvers", default="dense,sparse,pcg",
+                    help="solvers timed by --steps (chain: slow on loop-closure graphs)")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     rows = []
@@ -96,7 +98,7 @@ def main(argv=None) -> int:
         p, v = g.problem, g.values
         print(f"== {path.name}: {p.num_poses} poses, {p.num_points} points, n = {p.num_variables}", flush=True)
         if a.steps:
-            for c in solver_costs(p):
+            for c in solver_costs(p, candidates=tuple(a.step_solvers.split(","))):
                 t = time_step(c.solver, p, v) if c.name != "dense" or p.num_variables <= 3000 else float("nan")
                 print(f"  step {c.name:6s} estimated {c.seconds * 1e3:8.2f} ms  measured {t * 1e3:8.2f} ms  "
                       f"({c.flops / 1e6:.1f} Mflop, load {_load():.1f})", flush=True)

@@ -25,8 +25,11 @@ def _loop_graph(N=60, seed=0):
     t = np.linspace(0, 4 * np.pi, N, endpoint=False)
     truth = np.stack([(3 + 0.02 * np.arange(N)) * np.cos(t), (3 + 0.02 * np.arange(N)) * np.sin(t),
                       t + np.pi / 2], 1)
-    i = np.concatenate([np.arange(N - 1), [0, 5, 10, 30, 2, 12, 20]])
-    j = np.concatenate([np.arange(1, N), [N - 1, 25, 35, 38, N // 2 + 2, N // 2 + 12, N - 10]])
+    ci = np.array([0, 5, 10, 30, 2, 12, 20]) * N // 60
+    cj = np.array([N - 1, 25 * N // 60, 35 * N // 60, 38 * N // 60, N // 2 + 2 * N // 60,
+                   N // 2 + 12 * N // 60, N - 10 * N // 60])
+    i = np.concatenate([np.arange(N - 1), ci])
+    j = np.concatenate([np.arange(1, N), cj])
     z = np.asarray(between(jnp.asarray(truth[i]), jnp.asarray(truth[j]))) + \
         rng.normal(0, [0.02, 0.02, 0.01], (i.size, 3))
     groups = [F.between_factors(i, j, z, covariance=np.diag([0.02, 0.02, 0.01]) ** 2),
@@ -183,3 +186,19 @@ def test_wrong_structure_is_rejected(csam, loop):
     p, v, _ = loop
     with pytest.raises(ValueError, match="SparseCholesky: built for"):
         csam[2].build(p, linearize(p, v))
+
+
+def test_auto_picks_non_dense_above_a_size_threshold():
+    from jaxsam.horizontal.auto import choose_linear_solver, solver_costs
+
+    small, _ = _loop_graph(N=20)
+    assert isinstance(choose_linear_solver(small), DenseCholesky)
+    big, _ = _loop_graph(N=800)
+    costs = solver_costs(big)
+    assert [c.seconds for c in costs] == sorted(c.seconds for c in costs)
+    est = {c.name: c for c in costs}
+    assert est["dense"].flops == pytest.approx(big.num_variables ** 3 / 3, rel=0.01)
+    assert est["sparse"].flops < 1e-3 * est["dense"].flops
+    ls = choose_linear_solver(big)
+    assert not isinstance(ls, DenseCholesky)
+    assert type(ls).__name__ in ("SparseCholesky", "ChainSchur")

@@ -78,6 +78,78 @@ def time_step(ls, problem, values, repeat=3):
     return best
 
 
+def time_factor_peers(p, v, repeat=5):
+    """Factor + solve of the same matrix (the initial values' ``H + 1e-3 diag H``).
+
+    SparseCholesky (jitted numeric factorisation and solve, analysis excluded) against
+    cholespy (CHOLMOD on the host; analysis + factor + solve per call, as it has no
+    refactor) and klujax (``solve``, indices as jit arguments), in one run.
+    """
+    import equinox as eqx
+    import jax.numpy as jnp
+
+    out = {}
+    ls = SparseCholesky(p)
+    s = ls.build(p, linearize(p, v))
+    f = eqx.filter_jit(lambda ls, p, s: ls.solve(p, s, 1e-3))
+    x = jax.block_until_ready(f(ls, p, s))
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(ls, p, s))
+        best = min(best, time.perf_counter() - t0)
+    out["sparse_s"] = best
+    # the same matrix as scipy CSC, from the dense-free COO of the panel buffer
+    from jaxsam.horizontal.linear import DenseCholesky
+    n = p.num_variables
+    import scipy.sparse as sps
+    rows, cols, vals = [], [], []
+    lin = linearize(p, v)
+    free = np.asarray(p.free_mask())
+    for r, J, cidx in zip(lin.residuals, lin.jacobians, ls.gcols):
+        Jc = np.concatenate([np.asarray(j) for j in J], 2) * free[np.asarray(cidx)][:, None, :]
+        blk = np.einsum("kda,kdb->kab", Jc, Jc)
+        ci = np.asarray(cidx)
+        rows.append(np.repeat(ci[:, :, None], ci.shape[1], 2).reshape(-1))
+        cols.append(np.repeat(ci[:, None, :], ci.shape[1], 1).reshape(-1))
+        vals.append(blk.reshape(-1))
+    H = sps.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), (n, n)).tocsc()
+    H = H + sps.diags(1.0 - free)
+    d = H.diagonal()
+    A = (H + sps.diags(1e-3 * np.clip(d, 1e-9, 1e32))).tocsc()
+    A.sum_duplicates()
+    g = np.asarray(s.g)
+    try:
+        from cholespy import CholeskySolverD, MatrixType
+        best = float("inf")
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            ch = CholeskySolverD(n, A.indptr.astype(np.int32), A.indices.astype(np.int32),
+                                 A.data.copy(), MatrixType.CSC)
+            y = np.zeros(n)
+            ch.solve(-g, y)
+            best = min(best, time.perf_counter() - t0)
+        out["cholespy_s"] = best
+        out["cholespy_vs_sparse_max_diff"] = float(np.max(np.abs(y * free - np.asarray(x))))
+    except ImportError:
+        pass
+    try:
+        import klujax
+        Ac = A.tocoo()
+        Ai, Aj, Ax = (jnp.asarray(a) for a in (Ac.row.astype(np.int32), Ac.col.astype(np.int32), Ac.data))
+        kf = jax.jit(klujax.solve)
+        jax.block_until_ready(kf(Ai, Aj, Ax, -jnp.asarray(g)))
+        best = float("inf")
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            jax.block_until_ready(kf(Ai, Aj, Ax, -jnp.asarray(g)))
+            best = min(best, time.perf_counter() - t0)
+        out["klujax_s"] = best
+    except ImportError:
+        pass
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("files", nargs="*", default=["intel", "victoria", "manhattan"])
@@ -87,6 +159,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", action="store_true")
     ap.add_argument("--step-solvers", default="dense,sparse,pcg",
                     help="solvers timed by --steps (chain: slow on loop-closure graphs)")
+    ap.add_argument("--factor", action="store_true",
+                    help="time one factor + solve against cholespy and klujax on the same matrix")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     rows = []
@@ -97,12 +171,14 @@ def main(argv=None) -> int:
             g = read_g2o(path, missing_vertices="odometry")
         p, v = g.problem, g.values
         print(f"== {path.name}: {p.num_poses} poses, {p.num_points} points, n = {p.num_variables}", flush=True)
+        if a.factor:
+            print(json.dumps({"file": path.name, "factor_solve": time_factor_peers(p, v), "load": _load()}), flush=True)
         if a.steps:
             for c in solver_costs(p, candidates=tuple(a.step_solvers.split(","))):
                 t = time_step(c.solver, p, v) if c.name != "dense" or p.num_variables <= 3000 else float("nan")
                 print(f"  step {c.name:6s} estimated {c.seconds * 1e3:8.2f} ms  measured {t * 1e3:8.2f} ms  "
                       f"({c.flops / 1e6:.1f} Mflop, load {_load():.1f})", flush=True)
-        for sname in a.solvers.split(","):
+        for sname in [s for s in a.solvers.split(",") if s]:
             load = _load()
             t0 = time.perf_counter()
             ls = make_ls(sname, p)

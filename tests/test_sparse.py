@@ -54,14 +54,36 @@ def loop():
     return p, v, SparseCholesky(p, leaf_size=4)
 
 
+DAMPINGS = (0.0, 1e-3, 10.0)
+
+
+@eqx.filter_jit
+def _quantities(solver, p, v, rhs, cols, blocks):
+    """Everything compared against the dense path, in one compiled call per solver."""
+    s = solver.build(p, linearize(p, v))
+    sparse = isinstance(solver, SparseCholesky)
+    out = dict(steps=jnp.stack([solver.solve(p, s, d) for d in DAMPINGS]), g=s.g,
+               diag=s.diag if sparse else jnp.diag(s.H), rhs=solver.solve_rhs(p, s, rhs),
+               logdet=solver.logdet(p, s) if sparse else logdet_spd(s.H),
+               cov=solver.covariance_columns(p, s, cols))
+    if sparse:
+        out["blocks"] = solver.covariance_blocks(p, s, blocks)
+    else:
+        C = solver.covariance_columns(p, s, blocks.reshape(-1)).reshape(p.num_variables, *blocks.shape)
+        out["blocks"] = C[blocks, jnp.arange(blocks.shape[0])[:, None], :]
+    return out
+
+
 @pytest.fixture(scope="module", params=["loop", "csam"])
 def case(request, csam, loop):
     if request.param == "loop":
         p, v, ls = loop
     else:
         p, v, ls = csam[1][0].problem, csam[1][0].init, csam[2]
-    lin = linearize(p, v)
-    return p, v, ls, DENSE.build(p, lin), ls.build(p, lin)
+    rhs = jax.random.normal(jax.random.PRNGKey(3), (p.num_variables,))
+    cols = jnp.array([0, 3, 4, 5, 3 * (p.num_poses - 1) + 2, p.num_variables - 2, p.num_variables - 1])
+    blocks = 3 * jnp.array([1, p.num_poses // 2, p.num_poses - 1])[:, None] + jnp.arange(3)[None, :]
+    return p, ls, _quantities(DENSE, p, v, rhs, cols, blocks), _quantities(ls, p, v, rhs, cols, blocks)
 
 
 def _close(a, b, tol=1e-10):
@@ -70,43 +92,34 @@ def _close(a, b, tol=1e-10):
 
 
 def test_structure_is_a_permutation_with_fill(case):
-    p, _, ls, _, _ = case
+    p, ls, _, _ = case
     st, _ = sparse_structure(p, leaf_size=4)
     np.testing.assert_array_equal(np.sort(st.perm), np.arange(p.num_variables))
     assert ls.height >= 2 and ls.num_supernodes > 2       # a real tree, not one dense block
     assert ls.nnz < p.num_variables * (p.num_variables + 1) // 2
 
 
-@pytest.mark.parametrize("damping", [0.0, 1e-3, 10.0])
-def test_step_matches_dense(case, damping):
-    p, _, ls, sd, ss = case
-    _close(ls.solve(p, ss, damping), DENSE.solve(p, sd, damping))
-    _close(ss.g, sd.g)
-    _close(ss.diag, jnp.diag(sd.H))
+@pytest.mark.parametrize("k", range(len(DAMPINGS)))
+def test_step_matches_dense(case, k):
+    p, _, d, s = case
+    _close(s["steps"][k], d["steps"][k])
+    _close(s["g"], d["g"])
+    _close(s["diag"], d["diag"])
+    fixed = np.asarray(p.free_mask()) == 0
+    assert np.all(np.asarray(s["steps"][k])[fixed] == 0.0)
 
 
 def test_solve_rhs_logdet_marginals_match_dense(case):
-    p, _, ls, sd, ss = case
-    rhs = jax.random.normal(jax.random.PRNGKey(3), (p.num_variables,))
-    _close(ls.solve_rhs(p, ss, rhs), DENSE.solve_rhs(p, sd, rhs))
-    ld = float(logdet_spd(sd.H))
-    assert abs(float(ls.logdet(p, ss)) - ld) <= 1e-10 * abs(ld)
-    cols = jnp.array([0, 3, 4, 5, 3 * (p.num_poses - 1) + 2, p.num_variables - 2, p.num_variables - 1])
-    _close(ls.covariance_columns(p, ss, cols), DENSE.covariance_columns(p, sd, cols))
-    blocks = 3 * jnp.array([1, p.num_poses // 2, p.num_poses - 1])[:, None] + jnp.arange(3)[None, :]
-    Cb = ls.covariance_blocks(p, ss, blocks)
-    Cd = DENSE.covariance_columns(p, sd, blocks.reshape(-1)).reshape(p.num_variables, 3, 3)
-    _close(Cb, jnp.stack([Cd[blocks[i], i] for i in range(3)]))
+    p, _, d, s = case
+    _close(s["rhs"], d["rhs"])
+    assert abs(float(s["logdet"]) - float(d["logdet"])) <= 1e-10 * abs(float(d["logdet"]))
+    _close(s["cov"], d["cov"])
+    _close(s["blocks"], d["blocks"])
 
 
-def test_fixed_variables_give_zero(csam):
-    _, cps, ls = csam
-    p, v = cps[0].problem, cps[0].init
-    fixed = np.nonzero(np.asarray(p.free_mask()) == 0)[0]
-    assert fixed.size
-    ss = ls.build(p, linearize(p, v))
-    assert float(jnp.max(jnp.abs(ls.solve(p, ss, 1e-3)[fixed]))) == 0.0
-    assert float(jnp.max(jnp.abs(ls.covariance_columns(p, ss, jnp.asarray(fixed[:3]))))) == 0.0
+def test_csam_has_fixed_variables(csam):
+    p = csam[1][0].problem
+    assert np.any(np.asarray(p.free_mask()) == 0)       # the fixed-entry checks above bite
 
 
 def test_vmap_over_stacked_batch_matches_dense(csam):
@@ -162,7 +175,7 @@ def test_lm_solve_reaches_dense_cost(which, csam, loop):
     if which == "loop":
         p, v, ls = loop
     else:
-        p, v, ls = csam[1][1].problem, csam[1][1].init, SparseCholesky(csam[1][1].problem)
+        p, v, ls = csam[1][1].problem, csam[1][1].init, csam[2]   # same structure as cps[0]
     lm = dict(rtol=1e-14, atol=1e-14)
     sd = solve(p, v, LevenbergMarquardt(**lm))
     ss = solve(p, v, LevenbergMarquardt(**lm, linear_solver=ls))

@@ -31,7 +31,10 @@ from .structured import ChainSchur
 
 __all__ = ["choose_linear_solver", "solver_costs", "SolverCost"]
 
-# calibrated rates (seconds), 2-core x86 CPU, XLA CPU backend, float64; see benchmarks/README.md
+# rates (seconds), 2-core x86 CPU, XLA CPU backend, float64. Provisional: dense from
+# SOLVER-NOTES (n = 600 / 1500 / 3000: 6.5 / 7.5 / 16 GFlop/s), PCG from the g2o_files table,
+# sparse from cholespy-relative timings under load; recalibrate idle with
+# `benchmarks/bench_sparse.py --steps` (it prints estimate beside measurement).
 DENSE_RATE = 8e9         # flop/s of LAPACK potrf + potrs at n ~ 1000-3000
 DENSE_ASSEMBLY = 2e-9    # s per entry of the dense n x n matrix (zeros, scatter, diag ops)
 SCAN_STEP = 4e-6         # s per ChainSchur scan step (two sweeps)
@@ -39,7 +42,8 @@ CHAIN_RATE = 4e9         # flop/s of the Schur complement GEMM + Cholesky
 SPARSE_RATE = 1.5e9      # flop/s of batched small-panel LAPACK kernels
 SPARSE_STEP = 6e-5       # s per bucket (factor step + two solve steps: gathers, kernels, scatters)
 SPARSE_ENTRY = 4e-9      # s per stored / scattered factor entry
-PCG_ITERATIONS = 150     # CG iterations per LM step on loop-closure graphs (measured 50-1000)
+PCG_ITERATIONS = 600     # effective CG iterations per LM step: benchmarks/README.md (g2o_files) gives
+                         # Intel 0.75 s / 6 steps, Victoria 45 s / 145 steps (~600), M3500 ~5000
 PCG_ENTRY = 3e-9         # s per Jacobian-block entry per CG iteration (two passes)
 PCG_STEP = 3e-5          # s per CG iteration overhead
 DENSE_MAX = 4000         # never dense above this many variables (memory, compile)

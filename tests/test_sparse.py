@@ -1,0 +1,217 @@
+"""The sparse direct solve (SparseCholesky) reproduces the dense Cholesky path."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxsam.geometry import between, wrap_angle
+from jaxsam.horizontal import factors as F
+from jaxsam.horizontal.csam import joint_problem
+from jaxsam.horizontal.linear import DenseCholesky, linearize
+from jaxsam.horizontal.problem import Values, cost, make_problem, stack_problems
+from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve, solve_batch
+from jaxsam.horizontal.sparse import SparseCholesky, sparse_structure
+from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
+from jaxsam.tuning.losses import logdet_spd
+
+DENSE = DenseCholesky()
+
+
+def _loop_graph(N=60, seed=0):
+    """A pose graph with odometry, several loop closures and a prior, no points."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0, 4 * np.pi, N, endpoint=False)
+    truth = np.stack([(3 + 0.02 * np.arange(N)) * np.cos(t), (3 + 0.02 * np.arange(N)) * np.sin(t),
+                      t + np.pi / 2], 1)
+    ci = np.array([0, 5, 10, 30, 2, 12, 20]) * N // 60
+    cj = np.array([N - 1, 25 * N // 60, 35 * N // 60, 38 * N // 60, N // 2 + 2 * N // 60,
+                   N // 2 + 12 * N // 60, N - 10 * N // 60])
+    i = np.concatenate([np.arange(N - 1), ci])
+    j = np.concatenate([np.arange(1, N), cj])
+    z = np.asarray(between(jnp.asarray(truth[i]), jnp.asarray(truth[j]))) + \
+        rng.normal(0, [0.02, 0.02, 0.01], (i.size, 3))
+    groups = [F.between_factors(i, j, z, covariance=np.diag([0.02, 0.02, 0.01]) ** 2),
+              F.prior_factors([0], truth[:1], covariance=np.diag([0.1, 0.1, 0.05]) ** 2)]
+    p = make_problem(N, 0, groups)
+    init = truth + rng.normal(0, [0.2, 0.2, 0.05], truth.shape)
+    init[:, 2] = np.asarray(wrap_angle(jnp.asarray(init[:, 2])))
+    return p, Values(jnp.asarray(init), jnp.zeros((0, 2)))
+
+
+@pytest.fixture(scope="module")
+def csam():
+    sc = Scenario(num_steps=24)
+    layout = make_layout(sc)
+    cps = [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(3)]
+    return sc, cps, SparseCholesky(cps[0].problem, leaf_size=4)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    p, v = _loop_graph()
+    return p, v, SparseCholesky(p, leaf_size=4)
+
+
+DAMPINGS = (0.0, 1e-3, 10.0)
+
+
+@eqx.filter_jit
+def _quantities(solver, p, v, rhs, cols, blocks):
+    """Everything compared against the dense path, in one compiled call per solver."""
+    s = solver.build(p, linearize(p, v))
+    sparse = isinstance(solver, SparseCholesky)
+    out = dict(steps=jnp.stack([solver.solve(p, s, d) for d in DAMPINGS]), g=s.g,
+               diag=s.diag if sparse else jnp.diag(s.H), rhs=solver.solve_rhs(p, s, rhs),
+               logdet=solver.logdet(p, s) if sparse else logdet_spd(s.H),
+               cov=solver.covariance_columns(p, s, cols))
+    if sparse:
+        out["blocks"] = solver.covariance_blocks(p, s, blocks)
+    else:
+        C = solver.covariance_columns(p, s, blocks.reshape(-1)).reshape(p.num_variables, *blocks.shape)
+        out["blocks"] = C[blocks, jnp.arange(blocks.shape[0])[:, None], :]
+    return out
+
+
+@pytest.fixture(scope="module", params=["loop", "csam"])
+def case(request, csam, loop):
+    if request.param == "loop":
+        p, v, ls = loop
+    else:
+        p, v, ls = csam[1][0].problem, csam[1][0].init, csam[2]
+    rhs = jax.random.normal(jax.random.PRNGKey(3), (p.num_variables,))
+    cols = jnp.array([0, 3, 4, 5, 3 * (p.num_poses - 1) + 2, p.num_variables - 2, p.num_variables - 1])
+    blocks = 3 * jnp.array([1, p.num_poses // 2, p.num_poses - 1])[:, None] + jnp.arange(3)[None, :]
+    return p, ls, _quantities(DENSE, p, v, rhs, cols, blocks), _quantities(ls, p, v, rhs, cols, blocks)
+
+
+def _close(a, b, tol=1e-10):
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_allclose(a, b, rtol=tol, atol=tol * float(np.max(np.abs(b))))
+
+
+def test_structure_is_a_permutation_with_fill(case):
+    p, ls, _, _ = case
+    st, _ = sparse_structure(p, leaf_size=4)
+    np.testing.assert_array_equal(np.sort(st.perm), np.arange(p.num_variables))
+    assert ls.height >= 2 and ls.num_supernodes > 2       # a real tree, not one dense block
+    assert ls.nnz < p.num_variables * (p.num_variables + 1) // 2
+
+
+@pytest.mark.parametrize("k", range(len(DAMPINGS)))
+def test_step_matches_dense(case, k):
+    p, _, d, s = case
+    _close(s["steps"][k], d["steps"][k])
+    _close(s["g"], d["g"])
+    _close(s["diag"], d["diag"])
+    fixed = np.asarray(p.free_mask()) == 0
+    assert np.all(np.asarray(s["steps"][k])[fixed] == 0.0)
+
+
+def test_solve_rhs_logdet_marginals_match_dense(case):
+    p, _, d, s = case
+    _close(s["rhs"], d["rhs"])
+    assert abs(float(s["logdet"]) - float(d["logdet"])) <= 1e-10 * abs(float(d["logdet"]))
+    _close(s["cov"], d["cov"])
+    _close(s["blocks"], d["blocks"])
+
+
+def test_csam_has_fixed_variables(csam):
+    p = csam[1][0].problem
+    assert np.any(np.asarray(p.free_mask()) == 0)       # the fixed-entry checks above bite
+
+
+def test_vmap_over_stacked_batch_matches_dense(csam):
+    _, cps, ls = csam
+    stacked = stack_problems([c.problem for c in cps])
+    from jaxsam.horizontal.problem import problem_batch_axes
+    poses = jnp.stack([c.init.poses for c in cps])
+    points = jnp.stack([c.init.points for c in cps])
+
+    def one(solver, p, q, l):
+        s = solver.build(p, linearize(p, Values(q, l)))
+        return solver.solve(p, s, 1e-3), solver.logdet(p, s) if hasattr(solver, "logdet") else logdet_spd(s.H)
+
+    axes = problem_batch_axes(stacked)
+    steps, lds = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(axes, 0, 0)))(stacked, poses, points)
+    for k, c in enumerate(cps):
+        d, ldd = one(DENSE, c.problem, c.init.poses, c.init.points)
+        _close(steps[k], d)
+        assert abs(float(lds[k]) - float(ldd)) <= 1e-10 * abs(float(ldd))
+
+
+def _with_group(p, gi, measurement=None, sqrt_info=None):
+    g = p.groups[gi]
+    if measurement is not None:
+        p = eqx.tree_at(lambda q: q.groups[gi].measurement, p, measurement)
+    if sqrt_info is not None:
+        p = eqx.tree_at(lambda q: q.groups[gi].sqrt_info, p, sqrt_info)
+    return p
+
+
+def test_grad_of_step_and_logdet_matches_dense(csam):
+    _, cps, ls = csam
+    p, v = cps[2].problem, cps[2].init
+    w = jax.random.normal(jax.random.PRNGKey(5), (p.num_variables,))
+    gi = max(range(len(p.groups)), key=lambda i: p.groups[i].size)   # the largest group
+    z0, S0 = p.groups[gi].measurement, p.groups[gi].sqrt_info
+
+    def f(solver, z, S):
+        q = _with_group(p, gi, z, S)
+        s = solver.build(q, linearize(q, v))
+        ld = solver.logdet(q, s) if solver is ls else logdet_spd(s.H)
+        return jnp.sum(w * solver.solve(q, s, 1e-2)) + 0.01 * ld
+
+    gd = jax.jit(jax.grad(lambda z, S: f(DENSE, z, S), argnums=(0, 1)))(z0, S0)
+    gs = jax.jit(jax.grad(lambda z, S: f(ls, z, S), argnums=(0, 1)))(z0, S0)
+    for a, b in zip(gs, gd):
+        assert float(jnp.max(jnp.abs(b))) > 0
+        _close(a, b, 1e-9)
+
+
+@pytest.mark.parametrize("which", ["loop", "csam"])
+def test_lm_solve_reaches_dense_cost(which, csam, loop):
+    if which == "loop":
+        p, v, ls = loop
+    else:
+        p, v, ls = csam[1][1].problem, csam[1][1].init, csam[2]   # same structure as cps[0]
+    lm = dict(rtol=1e-14, atol=1e-14)
+    sd = solve(p, v, LevenbergMarquardt(**lm))
+    ss = solve(p, v, LevenbergMarquardt(**lm, linear_solver=ls))
+    assert int(ss.status) == 0
+    assert float(sd.cost) < 0.5 * float(cost(p, v))
+    assert abs(float(ss.cost) - float(sd.cost)) <= 1e-9 * float(sd.cost)
+    np.testing.assert_allclose(ss.values.poses, sd.values.poses, atol=1e-7)
+
+
+def test_marginal_covariances_through_solver(csam):
+    sc, cps, ls = csam
+    p, v = cps[0].problem, cps[0].init
+    ids = [1, sc.num_steps + 3, 2 * sc.num_steps + 1]
+    pd, ld = marginal_covariances(p, v, poses=ids, points=[0, 2])
+    ps, lt = marginal_covariances(p, v, poses=ids, points=[0, 2], linear_solver=ls)
+    _close(ps, pd)
+    _close(lt, ld)
+
+
+def test_wrong_structure_is_rejected(csam, loop):
+    p, v, _ = loop
+    with pytest.raises(ValueError, match="SparseCholesky: built for"):
+        csam[2].build(p, linearize(p, v))
+
+
+def test_auto_picks_non_dense_above_a_size_threshold():
+    from jaxsam.horizontal.auto import choose_linear_solver, solver_costs
+
+    small, _ = _loop_graph(N=20)
+    assert isinstance(choose_linear_solver(small), DenseCholesky)
+    big, _ = _loop_graph(N=800)
+    costs = solver_costs(big)
+    assert [c.seconds for c in costs] == sorted(c.seconds for c in costs)
+    est = {c.name: c for c in costs}
+    assert est["dense"].flops == pytest.approx(big.num_variables ** 3 / 3, rel=0.01)
+    assert est["sparse"].flops < 1e-3 * est["dense"].flops
+    ls = choose_linear_solver(big)
+    assert not isinstance(ls, DenseCholesky)
+    assert type(ls).__name__ in ("SparseCholesky", "ChainSchur")

@@ -6,7 +6,7 @@
 - problems (:mod:`.problem`): ``make_problem`` computes the one column layout and reads the
   gauge from the graph;
 - linear solvers (``AbstractLinearSolver``): ``DenseCholesky``, ``ChainSchur``,
-  ``BlockJacobiPCG``, and the automatic choice;
+  ``BlockJacobiPCG``, ``SparseCholesky``, and the automatic choice (``choose_linear_solver``);
 - ``solve`` (one damped loop, implicit-differentiation adjoint), ``solve_batch``,
   ``marginal_covariances``.
 """
@@ -18,10 +18,12 @@ from .factors import (FactorGroup, FactorKind, anchored_range_bearing_factors, b
 from .linear import AbstractLinearSolver, DenseCholesky
 from .structured import ChainSchur
 from .iterative import BlockJacobiPCG
+from .sparse import SparseCholesky
 from .motion import body_increment, motion_covariance, motion_edge, predict
 from .observation import cartesian_observation, observation_covariance
 from .problem import Layout, Problem, cost, dof, make_problem, residuals, stack_problems
 from .adjoint import ImplicitAdjoint
+from .auto import choose_linear_solver
 from .solver import (CONVERGED, FAILED, MAX_ITERS, GaussNewton, LevenbergMarquardt, Solution,
                      default_linear_solver, marginal_covariance, marginal_covariances, solve, solve_batch,
                      solve_optimistix)

@@ -62,7 +62,7 @@ class SolverCost(NamedTuple):
 def _jac_entries(problem) -> float:
     tot = 0.0
     for g in problem.groups:
-        D = sum(3 if s == "pose" else 2 for s in g.slots)
+        D = sum(t.dim for t in g.variable_types)
         tot += g.size * g.dim * D
     return tot
 
@@ -92,8 +92,22 @@ def solver_costs(problem, *, candidates=("dense", "chain", "sparse", "pcg")) -> 
     return sorted(out, key=lambda c: c.seconds)
 
 
+SMALL = 200              # variables: dense, no analysis
+CHAIN_EASY = 5e7         # flops: a chain + Schur step this cheap is taken without the sparse analysis
+
+
 def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense", "chain", "sparse", "pcg")):
-    """The linear solver with the smallest estimated step time whose memory fits ``max_bytes``."""
+    """The linear solver with the smallest estimated step time whose memory fits ``max_bytes``.
+
+    Shortcuts (no sparse analysis): ``DenseCholesky`` up to ``SMALL`` variables; ChainSchur
+    when its step costs at most ``CHAIN_EASY`` flops (two-vehicle C-SAM, Monte Carlo runs).
+    """
+    if problem.num_variables <= SMALL and "dense" in candidates:
+        return DenseCholesky()
+    if "chain" in candidates:
+        ls = ChainSchur(problem)
+        if 3.0 * ls.num_chain * ls.num_border ** 2 + ls.num_border ** 3 / 3.0 <= CHAIN_EASY:
+            return ls
     costs = [c for c in solver_costs(problem, candidates=candidates) if c.bytes <= max_bytes]
     if not costs:
         return BlockJacobiPCG()

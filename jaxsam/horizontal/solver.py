@@ -119,6 +119,22 @@ def _indices_concrete(problem) -> bool:
     return all(not isinstance(i, jax.core.Tracer) for g in problem.groups for i in g.indices)
 
 
+_CHOSEN: dict = {}
+
+
+def _structure_key(problem):
+    """Hashable structure of a problem: layout, groups, index bytes, fixed masks."""
+    import hashlib
+    h = hashlib.sha1()
+    for g in problem.groups:
+        h.update(g.kind.encode())
+        for i in g.indices:
+            h.update(np.ascontiguousarray(np.asarray(i)).tobytes())
+    for f in problem.fixed:
+        h.update(np.asarray(f).tobytes())
+    return (problem.layout, tuple((g.kind, g.size) for g in problem.groups), h.hexdigest())
+
+
 def default_linear_solver(problem: Problem):
     """The linear solver ``solve`` uses when none is given: a cost model on the structure
     (:func:`jaxsam.horizontal.auto.choose_linear_solver`). Inside a trace whose index arrays
@@ -126,7 +142,12 @@ def default_linear_solver(problem: Problem):
     ``BlockJacobiPCG``; build the solver outside ``jit`` to get the structured choice."""
     if _indices_concrete(problem):
         from .auto import choose_linear_solver
-        return choose_linear_solver(problem)
+        key = _structure_key(problem)
+        if key not in _CHOSEN:
+            if len(_CHOSEN) > 32:
+                _CHOSEN.clear()
+            _CHOSEN[key] = choose_linear_solver(problem)
+        return _CHOSEN[key]
     from .iterative import BlockJacobiPCG
     return DenseCholesky() if problem.num_variables <= 3000 else BlockJacobiPCG()
 

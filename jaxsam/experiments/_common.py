@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -12,9 +11,22 @@ import numpy as np
 
 
 def out_dir(path) -> Path:
-    """Create (if needed) and return the output folder."""
+    """Create (if needed) and return the output folder.
+
+    Raises:
+        OutputError: ``path`` exists and is not a folder, or it cannot be created or written.
+    """
+    from ..io.atomic import OutputError
+
     p = Path(path)
-    p.mkdir(parents=True, exist_ok=True)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"--out {path}: exists and is not a folder")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OutputError(f"--out {path}: cannot create the folder ({e.strerror or e})") from None
+    if not os.access(p, os.W_OK | os.X_OK):
+        raise OutputError(f"--out {path}: the folder is not writable")
     return p
 
 
@@ -31,32 +43,17 @@ def _jsonable(x):
 
 
 def write_json(path, obj) -> None:
-    """Write JSON atomically (temp file in the same folder, then rename)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(obj), f, indent=2, sort_keys=True)
-            f.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write JSON atomically (:func:`jaxsam.io.atomic.atomic_write`); NaN and inf become null."""
+    from ..io.atomic import atomic_write
+
+    atomic_write(path, json.dumps(_jsonable(obj), indent=2, sort_keys=True) + "\n")
 
 
-def save_figure(fig, path) -> None:
-    """Save a matplotlib figure as PNG atomically."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=130, bbox_inches="tight", format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+def save_figure(fig, path, dpi: int = 130) -> None:
+    """Save a matplotlib figure as PNG atomically (:func:`jaxsam.io.atomic.atomic_write`)."""
+    from ..io.atomic import atomic_write
+
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png"))
 
 
 class Timer:

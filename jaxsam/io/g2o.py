@@ -30,17 +30,15 @@ runs outside ``jit``.
 
 from __future__ import annotations
 
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import equinox as eqx
 import jax
 import numpy as np
 
 from ..horizontal.factors import FactorGroup
+from .errors import InputError
 from ..horizontal.problem import Problem, Values, cost
 
 __all__ = ["G2oGraph", "G2oError", "read_g2o", "parse_g2o", "write_g2o", "format_g2o",
@@ -54,7 +52,7 @@ _NIDS = {"VERTEX_SE2": 1, "VERTEX_XY": 1, "EDGE_SE2": 2, "EDGE_SE2_XY": 2, "EDGE
 _POSE, _POINT = 0, 1
 
 
-class G2oError(ValueError):
+class G2oError(InputError):
     """A malformed g2o file; the message names the file, the line and the problem."""
 
 
@@ -124,7 +122,8 @@ _cost_jit = eqx.filter_jit(cost)
 
 # --- reading ----------------------------------------------------------------------------
 
-def read_g2o(path, *, gauge: str = "auto", missing_vertices: str = "error") -> G2oGraph:
+def read_g2o(path, *, gauge: str = "auto", missing_vertices: str = "error",
+             init: str | None = None) -> G2oGraph:
     """Read a 2D g2o file.
 
     Args:
@@ -143,19 +142,56 @@ def read_g2o(path, *, gauge: str = "auto", missing_vertices: str = "error") -> G
             breadth-first spanning tree from the defined poses (or from the lowest id, at
             the origin), points from their first ``EDGE_SE2_XY``; :func:`write_g2o` writes
             them as new ``VERTEX_*`` lines at the top of the file.
+        init: ``None`` (default): the ``VERTEX`` lines give the initial values, and a file
+            with edges but no ``VERTEX`` line is an error that names this option;
+            ``"odometry"``: every pose is initialised along the chain of consecutive ids,
+            ``x_0`` the identity and ``x_k = x_{k-1} (+) z`` of the ``EDGE_SE2`` between the
+            ``(k-1)``-th and ``k``-th pose id (inverted when it runs ``k -> k-1``);
+            ``"spanning-tree"``: g2o's ``-guess``, composing ``EDGE_SE2`` measurements along a
+            breadth-first spanning tree from the lowest pose id (at the identity; each
+            further connected component from its own lowest id, with a warning). Vertices
+            no ``VERTEX`` line defines are created; points start at their first
+            ``EDGE_SE2_XY`` seen from the initialised pose.
         OSError: the file cannot be read.
     Warns:
         UserWarning: unknown record types were skipped (one warning with the counts).
     """
     path = str(path)
-    with open(path, "r", encoding="utf-8", errors="strict") as f:
-        text = f.read()
-    return parse_g2o(text, name=path, gauge=gauge, missing_vertices=missing_vertices)
+    with open(path, "rb") as f:
+        raw = f.read()
+    return parse_g2o(decode_text(raw, path), name=path, gauge=gauge,
+                     missing_vertices=missing_vertices, init=init)
+
+
+def decode_text(raw: bytes, name: str, error=None) -> str:
+    """UTF-8 ``raw`` as text, a leading byte-order mark dropped.
+
+    Raises:
+        G2oError (or ``error``): the bytes are not UTF-8 text (a binary file, Latin-1, ...),
+            naming the file, the line and the byte offset.
+    """
+    error = G2oError if error is None else error
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]
+    try:
+        text = raw.decode("utf-8", errors="strict")
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise error(f"{name}:{line}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset "
+                    f"{e.start}): a binary file, or another encoding such as Latin-1") from None
+    if "\x00" in text:
+        line = text.count("\n", 0, text.index("\x00")) + 1
+        raise error(f"{name}:{line}: a NUL byte: this is a binary file, not text")
+    return text
 
 
 def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
-              missing_vertices: str = "error") -> G2oGraph:
+              missing_vertices: str = "error", init: str | None = None) -> G2oGraph:
     """Parse the contents of a g2o file (see :func:`read_g2o`); ``name`` is used in messages."""
+    if init not in (None, "odometry", "spanning-tree"):
+        raise ValueError(f"parse_g2o: init must be None, 'odometry' or 'spanning-tree', got {init!r}")
+    if text.startswith("\ufeff"):
+        text = text[1:]
     lines = tuple(text.splitlines())
     rows: dict[str, list] = {t: [] for t in _FIELDS}
     rowline: dict[str, list] = {t: [] for t in _FIELDS}
@@ -189,7 +225,15 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
     if missing_vertices not in ("error", "odometry"):
         raise ValueError(f"parse_g2o: missing_vertices must be 'error' or 'odometry', "
                          f"got {missing_vertices!r}")
-    if missing_vertices == "odometry":
+    n_edges = sum(parsed[t][2].size for t in ("EDGE_SE2", "EDGE_SE2_XY", "EDGE_PRIOR_SE2"))
+    if (not pid.size and not lid.size and n_edges and missing_vertices == "error"
+            and init is None):
+        first = min(int(parsed[t][2][0]) for t in ("EDGE_SE2", "EDGE_SE2_XY", "EDGE_PRIOR_SE2")
+                    if parsed[t][2].size)
+        raise err(first, "the file has edges but no VERTEX lines (an edge-only file): give "
+                         "initial values with --init odometry or --init spanning-tree "
+                         "(read_g2o(..., init='odometry' | 'spanning-tree'))")
+    if missing_vertices == "odometry" or init is not None:
         # vertices that edges refer to but no VERTEX_* line defines: created, line -1,
         # values filled in below from the edges
         known = np.concatenate([pid, lid])
@@ -258,7 +302,12 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
         groups.append(_group("prior", (i,), rval[:, :3], W))
         factor_lines["prior"] = rline
 
-    if np.isnan(pval).any() or np.isnan(lval).any():
+    if init is not None:
+        pval, lval, ncomp = _initial_guess(pid, pval, lval, groups, init, name, eline, err)
+        if ncomp > 1:
+            warnings.warn(f"{name}: --init {init}: the EDGE_SE2 graph has {ncomp} connected "
+                          "components; each starts at the identity", stacklevel=3)
+    elif np.isnan(pval).any() or np.isnan(lval).any():
         pval, lval = _initialise(pval, lval, groups)
 
     fixed_p = np.zeros(pid.size, bool)
@@ -376,6 +425,59 @@ def _initialise(pval, lval, groups):
     return pval, lval
 
 
+def _initial_guess(pid, pval, lval, groups, init, name, eline, err):
+    """``--init odometry`` / ``spanning-tree`` (see :func:`read_g2o`): ``(poses, points, components)``."""
+    from collections import deque
+
+    n = pid.size
+    order = np.argsort(pid, kind="stable")          # pose indices in ascending id order
+    bet = [g for g in groups if g.kind == "between"]
+    gi = np.asarray(bet[0].indices[0]) if bet else np.zeros(0, int)
+    gj = np.asarray(bet[0].indices[1]) if bet else np.zeros(0, int)
+    z = np.asarray(bet[0].measurement) if bet else np.zeros((0, 3))
+    pval = np.full((n, 3), np.nan)
+    ncomp = 0
+    if init == "odometry":
+        if n:
+            pval[order[0]] = 0.0
+            ncomp = 1
+        fwd = {(a, b): e for e, (a, b) in reversed(list(enumerate(zip(gi.tolist(), gj.tolist()))))}
+        for a, b in zip(order[:-1].tolist(), order[1:].tolist()):
+            if (a, b) in fwd:
+                pval[b] = _np_compose(pval[a], z[fwd[(a, b)]])
+            elif (b, a) in fwd:
+                pval[b] = _np_compose(pval[a], _np_inverse(z[fwd[(b, a)]]))
+            else:
+                raise G2oError(f"{name}: --init odometry: no EDGE_SE2 between consecutive pose "
+                               f"ids {int(pid[a])} and {int(pid[b])}; use --init spanning-tree")
+    else:
+        adj = [[] for _ in range(n)]
+        for e, (a, b) in enumerate(zip(gi.tolist(), gj.tolist())):
+            adj[a].append((b, e, True))
+            adj[b].append((a, e, False))
+        done = np.zeros(n, bool)
+        for root in order.tolist():
+            if done[root]:
+                continue
+            ncomp += 1
+            pval[root] = 0.0
+            done[root] = True
+            queue = deque([root])
+            while queue:
+                a = queue.popleft()
+                for b, e, forward in adj[a]:
+                    if not done[b]:
+                        pval[b] = _np_compose(pval[a], z[e] if forward else _np_inverse(z[e]))
+                        done[b] = True
+                        queue.append(b)
+    lval = np.asarray(lval, float).copy()
+    for g in groups:  # observed points are re-initialised in the new pose frame
+        if g.kind == "point":
+            lval[np.asarray(g.indices[1])] = np.nan
+    pval_, lval_ = _initialise(pval, lval, [g for g in groups if g.kind == "point"])
+    return pval_, lval_, ncomp
+
+
 def _np_compose(a, b):
     c, s = np.cos(a[2]), np.sin(a[2])
     t = a[2] + b[2]
@@ -391,12 +493,15 @@ def _np_inverse(a):
 def _ints(fields, line_idx, tag, err):
     try:
         return np.asarray(fields, dtype=np.int64)
-    except ValueError:
+    except (ValueError, OverflowError):
         for f_ in fields:
             try:
-                int(f_)
+                v = int(f_)
             except ValueError:
                 raise err(line_idx, f"{tag}: vertex id {str(f_)!r} is not an integer") from None
+            if not -2 ** 63 <= v < 2 ** 63:
+                raise err(line_idx, f"{tag}: vertex id {str(f_)!r} is out of range "
+                                    "(ids are 64-bit integers)") from None
         raise
 
 
@@ -414,7 +519,7 @@ def _parse_block(tag, toks, line_idx, err):
     arr = np.asarray(toks, dtype=object)[:, 1:].astype(str)
     try:
         ids = arr[:, :nid].astype(np.int64)
-    except ValueError:
+    except (ValueError, OverflowError):
         for r in range(arr.shape[0]):
             _ints(arr[r, :nid], int(line_idx[r]), tag, err)
         raise
@@ -501,18 +606,9 @@ def write_g2o(path, graph: G2oGraph, values: Values | None = None) -> None:
     Every input line is kept: vertices get the new values with their original ids, all
     other records are written verbatim.
     """
-    text = format_g2o(graph, values)
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
-                               prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    from .atomic import atomic_write
+
+    atomic_write(path, format_g2o(graph, values))
 
 
 # --- GTSAM bridge (cross-checks and benchmarks; gtsam is an optional dependency) ---------

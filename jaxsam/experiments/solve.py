@@ -3,12 +3,18 @@
 Single file::
 
     jaxsam solve IN.g2o -o OUT.g2o [--method gn|lm] [--max-iters N] [--json REPORT]
+                 [--init odometry|spanning-tree] [--chunk-iters K] [--write-unconverged]
 
 writes ``OUT.g2o`` (every input line kept, vertices with their optimised values) and prints
 (and with ``--json`` writes) ``initial_chi2``, ``final_chi2`` (g2o's ``sum e^T Omega e``),
-``iterations``, ``converged``, ``compile_s`` (ahead-of-time lowering and compilation of the
-solve) and ``solve_s`` (wall time of one call of the compiled solve, measured after a warm-up
-call, ``block_until_ready``).
+``iterations``, ``converged``, ``status``, ``compile_s`` (ahead-of-time compilation of one
+chunk of iterations) and ``solve_s`` (wall time of all chunks). The solver runs in chunks of
+``--chunk-iters`` iterations of the one compiled :func:`jaxsam.horizontal.solve`, each
+warm-started from the last, so Ctrl-C stops a long solve within one chunk (exit 130).
+
+Exit codes: 0 converged; 2 bad arguments, input or output (nothing written); 3 the solve
+failed; 4 not converged within ``--max-iters``. With 3 or 4 the report is still printed and
+written, but ``OUT.g2o`` only with ``--write-unconverged``.
 
 Batch::
 
@@ -23,17 +29,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
-import time
 import warnings
 from pathlib import Path
 
-import numpy as np
-
+from ..datasets.g2o import (solution_report as _result, solve_chunked, solve_graph,  # noqa: F401
+                             solve_graphs, structure_difference, timed_compiled as _timed_compiled)
 from ._common import write_json
 
-__all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "structure_difference",
-           "make_solver"]
+__all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "solve_chunked",
+           "structure_difference", "make_solver"]
 
 _EPILOG = """\
 examples:
@@ -45,6 +51,8 @@ The cost is g2o's chi2 = sum_k e_k^T Omega_k e_k with g2o's error conventions
 A file with no FIX and no EDGE_PRIOR_SE2 holds its first pose fixed (gauge) and says so.
 With --batch, every file must have the same structure (vertex ids and edges); each input
 A.g2o is written optimised to DIR/A.g2o with --out-dir (nothing is written without it).
+Edge-only files (no VERTEX lines, e.g. M3500 from SE-Sync) need --init.
+Exit codes: 0 converged, 2 bad input/arguments/outputs, 3 failed, 4 not converged.
 """
 
 
@@ -62,17 +70,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-iters", type=int, default=100,
                         help="maximum iterations (linear solves), default 100")
     parser.add_argument("--linear-solver", default="auto", choices=("auto", "dense", "chain", "pcg"),
-                        help="linear solver of the step: 'dense' (Cholesky of the n x n normal "
-                        "matrix, for small problems), 'chain' (block-tridiagonal odometry chain "
-                        "+ dense Schur complement of the border: landmarks and loop-closure "
-                        "poses), 'pcg' (matrix-free conjugate gradients, block-Jacobi preconditioned: "
-                        "for pose graphs with many loop closures); 'auto' (default): dense up to "
-                        "%d variables, above it chain when its border Schur complement is cheap "
-                        "(a few hundred border scalars at most), else pcg" % _DENSE_MAX)
+                        help="linear solver of the step: dense (Cholesky of the normal matrix), "
+                        "chain (block-tridiagonal odometry chain + Schur complement of the border), "
+                        "pcg (block-Jacobi conjugate gradients); auto (default): dense up to "
+                        "%d variables, above it chain when its border is small, else pcg" % _DENSE_MAX)
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
                         help="edges to vertex ids no VERTEX line defines: an error (default), or "
-                        "create the vertices, initialised along the EDGE_SE2 spanning tree "
-                        "(for edge-only files such as M3500)")
+                        "create the vertices along the EDGE_SE2 spanning tree")
+    parser.add_argument("--init", choices=("odometry", "spanning-tree"), default=None,
+                        help="initial poses from the edges instead of the VERTEX lines (needed for "
+                        "edge-only files): odometry (x_0 identity, x_k = x_{k-1} (+) z of edge "
+                        "k-1 -> k) or spanning-tree (g2o's -guess: along a breadth-first tree)")
+    parser.add_argument("--chunk-iters", type=int, default=10,
+                        help="iterations per compiled call (default 10); Ctrl-C is honoured "
+                        "between chunks")
+    parser.add_argument("--write-unconverged", action="store_true",
+                        help="write -o / --out-dir even when the solve failed or did not converge")
     parser.add_argument("--json", metavar="REPORT", help="also write the report as JSON here")
 
 
@@ -147,97 +160,12 @@ def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", 
     raise ValueError(f"unknown method {method!r} (gn or lm)")
 
 
-def _timed_compiled(fn, *args, repeat: int = 1, warmup: bool = True):
-    """AOT-compile ``fn(*args)``; run once (warm-up), then time a second call.
-
-    With ``repeat > 1`` the fastest of that many timed calls is returned (noisy machines);
-    ``warmup=False`` times the first call of the compiled function (long benchmarks).
-    """
-    import equinox as eqx
-    import jax
-
-    jitted = eqx.filter_jit(fn)
-    t0 = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
-    compile_s = time.perf_counter() - t0
-    if warmup:
-        jax.block_until_ready(compiled(*args))
-    best = float("inf")
-    for _ in range(max(1, int(repeat))):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(*args))
-        best = min(best, time.perf_counter() - t0)
-    return out, compile_s, best
-
-
-def _result(sol, i=None) -> dict:
-    def pick(a):
-        a = np.asarray(a)
-        return a if i is None else a[i]
-
-    from ..horizontal import CONVERGED, FAILED
-
-    status = int(pick(sol.status))
-    return {"initial_chi2": float(pick(sol.initial_cost)), "final_chi2": float(pick(sol.cost)),
-            "iterations": int(pick(sol.iterations)), "converged": status == CONVERGED,
-            "status": {CONVERGED: "converged", FAILED: "failed"}.get(status, "max_iters")}
-
-
-def solve_graph(graph, solver):
-    """Solve one :class:`~jaxsam.io.G2oGraph`: ``(Solution, compile_s, solve_s)``."""
-    from ..horizontal import solve
-
-    return _timed_compiled(solve, graph.problem, graph.values, solver)
-
-
-def structure_difference(a, b) -> str | None:
-    """Why two graphs cannot share a batch (``None`` if they have one structure)."""
-    if a.num_poses != b.num_poses or a.num_points != b.num_points:
-        return f"{a.num_poses} poses / {a.num_points} points against {b.num_poses} / {b.num_points}"
-    if not (np.array_equal(a.pose_ids, b.pose_ids) and np.array_equal(a.point_ids, b.point_ids)):
-        return "the vertex ids differ"
-    ka = [(g.kind, g.size) for g in a.problem.groups]
-    kb = [(g.kind, g.size) for g in b.problem.groups]
-    if ka != kb:
-        return f"edge groups (kind, count) {ka} against {kb}"
-    for ga, gb in zip(a.problem.groups, b.problem.groups):
-        for ia, ib in zip(ga.indices, gb.indices):
-            if not np.array_equal(np.asarray(ia), np.asarray(ib)):
-                return f"their {ga.kind} edges connect other vertices"
-    if not (np.array_equal(a.problem.fixed_poses, b.problem.fixed_poses)
-            and np.array_equal(a.problem.fixed_points, b.problem.fixed_points)):
-        return "they fix other vertices"
-    return None
-
-
-def solve_graphs(graphs, solver):
-    """Solve same-structure graphs in one vmapped call: ``(Solution (batched), compile_s, solve_s)``.
-
-    Raises:
-        ValueError: two graphs differ in structure (naming both files and the difference).
-    """
-    import jax
-
-    from ..horizontal import Values, solve_batch, stack_problems
-
-    g0 = graphs[0]
-    for g in graphs[1:]:
-        why = structure_difference(g0, g)
-        if why:
-            raise ValueError(f"--batch needs files of one structure: {g.path} differs from "
-                             f"{g0.path}: {why}")
-    stacked = stack_problems([g.problem for g in graphs])
-    values = Values(jax.numpy.stack([g.values.poses for g in graphs]),
-                    jax.numpy.stack([g.values.points for g in graphs]))
-    return _timed_compiled(solve_batch, stacked, values, solver)
-
-
-def _read(path, missing):
+def _read(path, args):
     from ..io import read_g2o
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        g = read_g2o(path, missing_vertices=missing)
+        g = read_g2o(path, missing_vertices=args.missing_vertices, init=args.init)
     for w in caught:
         print(f"jaxsam solve: note: {w.message}", file=sys.stderr)
     if g.problem.num_variables == 0 or not g.problem.groups:
@@ -245,65 +173,96 @@ def _read(path, missing):
     return g
 
 
-def run(args) -> int:
-    from ..io import G2oError, write_g2o
-    from ..horizontal import Values
+def _check_outputs(args) -> None:
+    """Every output path checked writable before any work (nothing is written yet)."""
+    from ..io.atomic import OutputError, check_writable
 
-    try:
-        if args.batch:
-            if args.input or args.output:
-                raise ValueError("give either IN.g2o [-o OUT.g2o] or --batch FILES (with --out-dir)")
-            names = [Path(p).name for p in args.batch]
-            if args.out_dir and len(set(names)) != len(names):
-                raise ValueError("--out-dir: two inputs have the same file name; outputs would "
-                                 "overwrite each other")
-            graphs = [_read(p, args.missing_vertices) for p in args.batch]
-            solver = make_solver(args.method, args.max_iters, args.linear_solver,
-                                 graphs[0].problem)
-            print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
-                  f"{graphs[0].num_points} points each; method {args.method}", file=sys.stderr)
-            sol, compile_s, solve_s = solve_graphs(graphs, solver)
-            out_dir = Path(args.out_dir) if args.out_dir else None
-            if out_dir is not None:
-                out_dir.mkdir(parents=True, exist_ok=True)
-            files = []
-            for i, g in enumerate(graphs):
-                r = {"file": g.path, **_result(sol, i)}
-                if out_dir is not None:
-                    out = out_dir / Path(g.path).name
+    if args.batch and (args.input or args.output):
+        raise ValueError("give either IN.g2o [-o OUT.g2o] or --batch FILES (with --out-dir)")
+    if not args.batch and not args.input:
+        raise ValueError("no input file (give IN.g2o, or --batch FILES)")
+    if not args.batch and args.out_dir:
+        raise ValueError("--out-dir is for --batch; use -o OUT.g2o for one file")
+    outs = [p for p in (args.output, args.json) if p]
+    if len(outs) == 2 and Path(outs[0]).resolve() == Path(outs[1]).resolve():
+        raise ValueError(f"-o and --json name the same file {outs[0]}")
+    for p in outs:
+        check_writable(p)
+    if args.out_dir:
+        d = Path(args.out_dir)
+        if d.exists() and not d.is_dir():
+            raise OutputError(f"--out-dir {d}: exists and is not a folder")
+        names = [Path(p).name for p in args.batch]
+        if len(set(names)) != len(names):
+            raise ValueError("--out-dir: two inputs have the same file name; outputs would "
+                             "overwrite each other")
+        up = next(q for q in [d, *d.resolve().parents] if q.exists())
+        if not os.access(up, os.W_OK | os.X_OK):
+            raise OutputError(f"--out-dir {d}: {up} is not writable")
+
+
+def _exit_code(results) -> int:
+    from ..cli import EXIT_NOT_CONVERGED, EXIT_SOLVE_FAILED
+
+    status = {r["status"] for r in results}
+    return EXIT_SOLVE_FAILED if "failed" in status else EXIT_NOT_CONVERGED if "max_iters" in status else 0
+
+
+def run(args) -> int:
+    from ..horizontal import Values
+    from ..io import write_g2o
+
+    _check_outputs(args)
+    if args.batch:
+        graphs = [_read(p, args) for p in args.batch]
+        solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem)
+        print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
+              f"{graphs[0].num_points} points each; method {args.method}", file=sys.stderr)
+        sol, compile_s, solve_s = solve_graphs(graphs, solver)
+        files = [{"file": g.path, **_result(sol, i)} for i, g in enumerate(graphs)]
+        report = {"method": args.method, "batch_size": len(graphs),
+                  "linear_solver": type(solver.linear_solver).__name__,
+                  "compile_s": compile_s, "solve_s": solve_s, "files": files}
+        if args.out_dir:
+            Path(args.out_dir).mkdir(parents=True, exist_ok=True)
+            for i, (g, r) in enumerate(zip(graphs, files)):
+                if r["converged"] or args.write_unconverged:
+                    out = Path(args.out_dir) / Path(g.path).name
                     write_g2o(out, g, Values(sol.values.poses[i], sol.values.points[i]))
                     r["output"] = str(out)
-                files.append(r)
-            report = {"method": args.method, "batch_size": len(graphs),
-                      "linear_solver": type(solver.linear_solver).__name__,
-                      "compile_s": compile_s, "solve_s": solve_s, "files": files}
-        else:
-            if not args.input:
-                raise ValueError("no input file (give IN.g2o, or --batch FILES)")
-            if args.out_dir:
-                raise ValueError("--out-dir is for --batch; use -o OUT.g2o for one file")
-            g = _read(args.input, args.missing_vertices)
-            solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem)
-            print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
-                  f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
-                  file=sys.stderr)
-            sol, compile_s, solve_s = solve_graph(g, solver)
-            report = {"file": g.path, "method": args.method,
-                      "linear_solver": type(solver.linear_solver).__name__,
-                      **_result(sol), "compile_s": compile_s, "solve_s": solve_s}
-            if args.output:
-                write_g2o(args.output, g, sol.values)
-                report["output"] = args.output
-    except (G2oError, ValueError, OSError) as e:
-        print(f"jaxsam solve: error: {e}", file=sys.stderr)
-        return 2
+        results = files
+    else:
+        g = _read(args.input, args)
+        solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem)
+        print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
+              f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
+              file=sys.stderr)
+        sol, compile_s, solve_s = solve_graph(g, solver, args.chunk_iters)
+        report = {"file": g.path, "method": args.method,
+                  "linear_solver": type(solver.linear_solver).__name__,
+                  **_result(sol), "compile_s": compile_s, "solve_s": solve_s}
+        if args.output and (report["converged"] or args.write_unconverged):
+            write_g2o(args.output, g, sol.values)
+            report["output"] = args.output
+        results = [report]
+    code = _exit_code(results)
     print(json.dumps(report, indent=2))
     if args.json:
         write_json(args.json, report)
-    return 0
+    for r in results:
+        if not r["converged"]:
+            kept = "written anyway (--write-unconverged)" if "output" in r else \
+                "not written (--write-unconverged writes it)" if (args.output or args.out_dir) else ""
+            print(f"jaxsam solve: error: {r.get('file', args.input)}: "
+                  f"{'the solve failed' if r['status'] == 'failed' else 'not converged'} "
+                  f"(status {r['status']} after {r['iterations']} iterations)"
+                  f"{'; output ' + kept if kept else ''}", file=sys.stderr)
+    return code
 
 
 def main(argv=None) -> int:
+    from ..cli import _run_guarded
+
     parser = argparse.ArgumentParser(prog="jaxsam solve", description=__doc__.splitlines()[0])
     add_arguments(parser)
-    return run(parser.parse_args(argv))
+    return _run_guarded("solve", run, parser.parse_args(argv), "--debug" in (argv or []))

@@ -1,0 +1,147 @@
+"""Solving g2o graphs: one file in chunks of iterations, a batch of one structure in one call.
+
+The library side of ``jaxsam solve`` (:mod:`jaxsam.experiments.solve` parses arguments and
+writes files): :func:`solve_graph`, :func:`solve_chunked` (interruptible long solves),
+:func:`solve_graphs` and :func:`structure_difference` (batches), :func:`timed_compiled`
+(ahead-of-time compile timed apart from the run).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["solve_graph", "solve_chunked", "solve_graphs", "structure_difference",
+           "timed_compiled", "solution_report"]
+
+
+def timed_compiled(fn, *args, repeat: int = 1, warmup: bool = True):
+    """AOT-compile ``fn(*args)``; run once (warm-up), then time a second call.
+
+    With ``repeat > 1`` the fastest of that many timed calls is returned (noisy machines);
+    ``warmup=False`` times the first call of the compiled function (long benchmarks).
+    """
+    import equinox as eqx
+    import jax
+
+    jitted = eqx.filter_jit(fn)
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    if warmup:
+        jax.block_until_ready(compiled(*args))
+    best = float("inf")
+    for _ in range(max(1, int(repeat))):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+    return out, compile_s, best
+
+
+def solution_report(sol, i=None) -> dict:
+    """``initial_chi2``, ``final_chi2``, ``iterations``, ``converged``, ``status`` of a solution
+    (of batch member ``i``)."""
+    def pick(a):
+        a = np.asarray(a)
+        return a if i is None else a[i]
+
+    from ..horizontal import CONVERGED, FAILED
+
+    status = int(pick(sol.status))
+    return {"initial_chi2": float(pick(sol.initial_cost)), "final_chi2": float(pick(sol.cost)),
+            "iterations": int(pick(sol.iterations)), "converged": status == CONVERGED,
+            "status": {CONVERGED: "converged", FAILED: "failed"}.get(status, "max_iters")}
+
+
+def solve_graph(graph, solver, chunk_iters: int | None = None):
+    """Solve one :class:`~jaxsam.io.G2oGraph`: ``(Solution, compile_s, solve_s)``.
+
+    With ``chunk_iters``, through :func:`solve_chunked`; else one call, timed after a warm-up.
+    """
+    from ..horizontal import solve
+
+    if chunk_iters is None:
+        return timed_compiled(solve, graph.problem, graph.values, solver)
+    return solve_chunked(graph.problem, graph.values, solver, chunk_iters)
+
+
+def solve_chunked(problem, values, solver, chunk_iters: int = 10):
+    """:func:`jaxsam.horizontal.solve` in chunks of ``chunk_iters`` iterations, warm-started.
+
+    One compiled call (the solver with ``max_iters = chunk_iters``) serves every chunk; the
+    loop stops when a chunk converges or fails, or after ``solver.max_iters`` iterations in all
+    (rounded up to whole chunks). Between chunks a pending Ctrl-C is raised as
+    ``KeyboardInterrupt`` (:class:`jaxsam.cli.deferred_interrupts`). Gauss-Newton gives the
+    same iterates as one call; Levenberg-Marquardt restarts its damping at each chunk.
+    Returns ``(Solution, compile_s, solve_s)``, ``iterations`` summed over the chunks.
+    """
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+
+    from ..cli import deferred_interrupts
+    from ..horizontal import MAX_ITERS, Solution, solve
+
+    if chunk_iters < 1:
+        raise ValueError(f"--chunk-iters must be >= 1, got {chunk_iters}")
+    chunk = dataclasses.replace(solver, max_iters=min(int(chunk_iters), solver.max_iters))
+    t0 = time.perf_counter()
+    with deferred_interrupts():
+        compiled = eqx.filter_jit(solve).lower(problem, values, chunk).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    total, initial, v = 0, None, values
+    while True:
+        with deferred_interrupts():
+            sol = jax.block_until_ready(compiled(problem, v, chunk))
+        total += int(sol.iterations)
+        initial = sol.initial_cost if initial is None else initial
+        v = sol.values
+        if int(sol.status) != MAX_ITERS or total >= solver.max_iters:
+            break
+    return (Solution(v, sol.cost, initial, jax.numpy.asarray(total), sol.status), compile_s,
+            time.perf_counter() - t0)
+
+
+def structure_difference(a, b) -> str | None:
+    """Why two graphs cannot share a batch (``None`` if they have one structure)."""
+    if a.num_poses != b.num_poses or a.num_points != b.num_points:
+        return f"{a.num_poses} poses / {a.num_points} points against {b.num_poses} / {b.num_points}"
+    if not (np.array_equal(a.pose_ids, b.pose_ids) and np.array_equal(a.point_ids, b.point_ids)):
+        return "the vertex ids differ"
+    ka = [(g.kind, g.size) for g in a.problem.groups]
+    kb = [(g.kind, g.size) for g in b.problem.groups]
+    if ka != kb:
+        return f"edge groups (kind, count) {ka} against {kb}"
+    for ga, gb in zip(a.problem.groups, b.problem.groups):
+        for ia, ib in zip(ga.indices, gb.indices):
+            if not np.array_equal(np.asarray(ia), np.asarray(ib)):
+                return f"their {ga.kind} edges connect other vertices"
+    if not (np.array_equal(a.problem.fixed_poses, b.problem.fixed_poses)
+            and np.array_equal(a.problem.fixed_points, b.problem.fixed_points)):
+        return "they fix other vertices"
+    return None
+
+
+def solve_graphs(graphs, solver):
+    """Solve same-structure graphs in one vmapped call: ``(Solution (batched), compile_s, solve_s)``.
+
+    Raises:
+        ValueError: two graphs differ in structure (naming both files and the difference).
+    """
+    import jax
+
+    from ..horizontal import Values, solve_batch, stack_problems
+
+    g0 = graphs[0]
+    for g in graphs[1:]:
+        why = structure_difference(g0, g)
+        if why:
+            raise ValueError(f"--batch needs files of one structure: {g.path} differs from "
+                             f"{g0.path}: {why}")
+    stacked = stack_problems([g.problem for g in graphs])
+    values = Values(jax.numpy.stack([g.values.poses for g in graphs]),
+                    jax.numpy.stack([g.values.points for g in graphs]))
+    return timed_compiled(solve_batch, stacked, values, solver)

@@ -14,12 +14,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxsam.experiments import mrclam as E
+import argparse
+
+from jaxsam.datasets import mrclam as E
+from jaxsam.experiments import mrclam as X
 from jaxsam.horizontal.csam import NoiseParams
 from jaxsam.horizontal.motion import body_increment
 from jaxsam.horizontal.team import (equivalent_control, integrate_controls, team_problem,
                                     umeyama_se2)
-from jaxsam.io.mrclam import load_mrclam, read_table
+from jaxsam.datasets.mrclam import MrclamError, load_mrclam, read_table
 
 HEADER = "# UTIAS Multi-Robot Cooperative Localization and Mapping Dataset\n# synthetic\n# {}\n# cols\n"
 T0 = 1248444175.0
@@ -186,7 +189,7 @@ def test_equivalent_control_round_trip():
     dt = rng.uniform(0.1, 4.0, size=50)
     u = equivalent_control(jnp.asarray(U), jnp.asarray(dt))
     np.testing.assert_allclose(body_increment(u, jnp.asarray(dt)), U, atol=1e-12)
-    np.testing.assert_allclose(E._np_equivalent_control(U, dt), u, atol=1e-12)
+    np.testing.assert_allclose(E._equivalent_control(U, dt), u, atol=1e-12)
 
 
 def test_umeyama_recovers_transform():
@@ -277,21 +280,21 @@ def test_team_csam_recovers_truth_without_noise(synth_meas):
     # initial values: keyframes in each robot's own frame, anchors separate. From the true
     # local keyframes and true anchors the noise-free cost is zero.
     ref = kf_true[0][0]
-    local = [E._np_between(np.broadcast_to(k[0], k.shape), k) for k in kf_true]
-    anchors = np.stack([E._np_between(ref, k[0]) for k in kf_true])
+    local = [E._between(np.broadcast_to(k[0], k.shape), k) for k in kf_true]
+    anchors = np.stack([E._between(ref, k[0]) for k in kf_true])
     tp_true = team_problem(meas, NOISE, poses_local=local, anchors0=anchors)
     np.testing.assert_allclose(tp_true.init.poses[:int(meas.num_poses[0])], local[0], atol=1e-12)
     assert float(jnp.sum(jnp.stack([jnp.sum(g.whitened(*tp_true.init) ** 2)
                                     for g in tp_true.problem.groups]))) < 1e-6  # file rounding
-    sol, _, _ = E.solve_timed(tp.problem, tp.init, E._solver("dense"))  # shared with the run below
+    sol, _, _ = E.solve_timed(tp.problem, tp.init, E.lm_solver("dense"))  # shared with the run below
     assert float(sol.cost) < 1e-8 * float(sol.initial_cost) + 1e-8
-    world = E._world_poses(tp, sol)
+    world = E.world_poses(tp, sol)
     # common frame = robot 1's first keyframe: express truth there
     for i in range(3):
-        exp = E._np_between(np.broadcast_to(ref, kf_true[i].shape), kf_true[i])
+        exp = E._between(np.broadcast_to(ref, kf_true[i].shape), kf_true[i])
         np.testing.assert_allclose(world[i][:, :2], exp[:, :2], atol=1e-6)
     lm = np.array([LANDMARKS[s] for s in ds.landmark_subjects])
-    lm_ref = E._np_between(np.broadcast_to(ref, (4, 3)), np.concatenate([lm, np.zeros((4, 1))], 1))[:, :2]
+    lm_ref = E._between(np.broadcast_to(ref, (4, 3)), np.concatenate([lm, np.zeros((4, 1))], 1))[:, :2]
     np.testing.assert_allclose(sol.values.points, lm_ref, atol=1e-6)
 
 
@@ -317,7 +320,7 @@ def test_team_single_robot_and_errors(synth_meas):
 def test_ekf_slam_tracks_truth_without_noise(synth_meas):
     ds, P, meas, kf_true = synth_meas
     poses, lms = E.ekf_slam(meas, 2, NOISE, pad=E.ekf_pad(meas))
-    exp = E._np_between(np.broadcast_to(kf_true[2][0], kf_true[2].shape), kf_true[2])
+    exp = E._between(np.broadcast_to(kf_true[2][0], kf_true[2].shape), kf_true[2])
     np.testing.assert_allclose(poses[:, :2], exp[:, :2], atol=1e-6)
 
 
@@ -327,9 +330,9 @@ def test_experiment_end_to_end(tmp_path):
     folder = tmp_path / "MRCLAM_Noisy"
     write_dataset(folder, gt_robots=(1, 2), noise=0.02, seed=3)  # same structure as `synth`
     out = tmp_path / "out"
-    args = E.argparse.Namespace(dataset=str(folder), out=str(out), rate=0.5, t_max=None, robots=None,
+    args = argparse.Namespace(dataset=str(folder), out=str(out), rate=0.5, t_max=None, robots=None,
                                 train_fraction=0.5, linear_solver="dense", no_figures=False)
-    assert E.run(args) == 0
+    assert X.run(args) == 0
     m = json.loads((out / "metrics.json").read_text())
     for k in ("ate_dead_reckoning", "ate_single_sam", "ate_ekf", "ate_csam", "landmark_rmse", "solve_s"):
         assert k in m

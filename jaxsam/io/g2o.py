@@ -353,6 +353,7 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
                       f"{', ...' if lonely.size > 10 else ''})", stacklevel=3)
         fixed_p |= ~used_p
         fixed_l |= ~used_l
+    _warn_components(name, groups, fixed_p, fixed_l)
     problem = Problem(groups=tuple(groups), num_poses=int(pid.size), num_points=int(lid.size),
                       fixed_poses=_dev(fixed_p), fixed_points=_dev(fixed_l), gauge_note=note)
     values = Values(np.asarray(pval, dtype=np.float64).reshape(-1, 3),
@@ -361,6 +362,50 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
     return G2oGraph(path=name, problem=problem, values=values, pose_ids=pid, point_ids=lid,
                     lines=lines, pose_lines=pline, point_lines=lline,
                     factor_lines=factor_lines, unknown=unknown)
+
+
+def components(num_poses: int, num_points: int, groups) -> np.ndarray:
+    """Connected-component label of every variable (poses, then points) over the edges."""
+    parent = np.arange(num_poses + num_points)
+
+    def find(a):
+        root = a
+        while parent[root] != root:
+            root = parent[root]
+        while parent[a] != root:
+            parent[a], a = root, parent[a]
+        return root
+
+    for g in groups:
+        if len(g.indices) < 2:
+            continue
+        cols = [np.asarray(ix) + (num_poses if slot == "point" else 0)
+                for slot, ix in zip(g.slots, g.indices)]
+        for a, b in zip(cols[0].tolist(), cols[1].tolist()):
+            ra, rb = find(a), find(b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+    return np.array([find(a) for a in range(parent.size)], dtype=np.int64)
+
+
+def _warn_components(name, groups, fixed_p, fixed_l):
+    """Warn when the graph falls apart into pieces, naming how many have no gauge."""
+    n, m = fixed_p.size, fixed_l.size
+    lab = components(n, m, groups)
+    anchored = np.concatenate([fixed_p, fixed_l]).copy()
+    for g in groups:
+        if g.kind == "prior":
+            anchored[np.asarray(g.indices[0])] = True
+    roots = np.unique(lab)
+    if roots.size <= 1:
+        return
+    held = np.zeros(lab.size, bool)
+    np.logical_or.at(held, lab, anchored)
+    free = int((~held[roots]).sum())
+    warnings.warn(f"{name}: the graph has {roots.size} connected components; "
+                  + (f"{free} of them have no FIX, prior or gauge vertex, so their position is "
+                     "not determined and the solve fails" if free else "each holds a fixed "
+                     "vertex or a prior"), stacklevel=4)
 
 
 def _dev(a):

@@ -363,3 +363,92 @@ def test_real_dataset6_loads():
     # Robot 1's ground truth ends ~128 s before the others' (the README's quirk)
     ends = [r.groundtruth[-1, 0] for r in ds.robots]
     assert 100 < max(ends[1:]) - ends[0] < 160
+
+
+# --------------------------------------------------------------------------- hostile folders (issue 16)
+
+def _copy(src: Path, dst: Path) -> Path:
+    dst.mkdir()
+    for f in src.iterdir():
+        (dst / f.name).write_bytes(f.read_bytes())
+    return dst
+
+
+def test_missing_robot_file_is_named(synth, tmp_path):
+    """A robot without its odometry file must not silently become a landmark."""
+    bad = _copy(synth[0], tmp_path / "bad")
+    (bad / "Robot2_Odometry.dat").unlink()
+    with pytest.raises(MrclamError, match=r"Robot2_Odometry\.dat: missing \(subject 2 is in "
+                                          r"Barcodes\.dat but not in Landmark_Groundtruth\.dat"):
+        load_mrclam(bad)
+    # all its files gone: still a robot (it is not a surveyed landmark)
+    for f in bad.glob("Robot2_*"):
+        f.unlink()
+    with pytest.raises(MrclamError, match=r"Robot2_Odometry\.dat: missing"):
+        load_mrclam(bad)
+    with pytest.raises(MrclamError, match="is a landmark, not a robot"):
+        load_mrclam(synth[0], robots=[1, 6])
+
+
+def test_duplicate_barcode_is_an_error(synth, tmp_path):
+    bad = _copy(synth[0], tmp_path / "bad")
+    f = bad / "Barcodes.dat"
+    f.write_text(f.read_text().replace("\t 41 \n", "\t 14 \n"))  # robot 3 gets robot 2's barcode
+    with pytest.raises(MrclamError, match=r"Barcodes\.dat:7: barcode 14 listed twice \(first on line 6\)"):
+        load_mrclam(bad)
+
+
+def test_corrupted_first_time_is_an_error_naming_the_line(synth, tmp_path):
+    """A first odometry time of 0 would make prepare() build ~6e8 keyframes."""
+    bad = _copy(synth[0], tmp_path / "bad")
+    f = bad / "Robot1_Odometry.dat"
+    lines = f.read_text().splitlines(True)
+    lines[4] = "0.0 \t 0.1 \t 0.0 \n"
+    f.write_text("".join(lines))
+    with pytest.raises(MrclamError, match=r"Robot1_Odometry\.dat:5: time 0 is 1\.25e\+09 s from"):
+        load_mrclam(bad)
+    ds = load_mrclam(bad, max_span_s=1e10)  # the guard in prepare() catches it instead
+    with pytest.raises(ValueError, match="keyframes at --rate 0.5 Hz.*lower --rate or set --t-max"):
+        E.prepare(ds, 0.5)
+
+
+def test_header_only_measurement_file_and_bom(synth, tmp_path):
+    ok = _copy(synth[0], tmp_path / "ok")
+    f = ok / "Robot3_Measurement.dat"
+    f.write_text("".join(f.read_text().splitlines(True)[:4]))
+    b = ok / "Barcodes.dat"
+    b.write_bytes(b"\xef\xbb\xbf" + b.read_bytes())  # a BOM: same answer as without
+    ds = load_mrclam(ok)
+    ref = load_mrclam(synth[0])
+    assert ds.robot_subjects == (1, 2, 3) and ds.barcodes == ref.barcodes
+    assert ds.robots[2].measurements.shape == (0, 4)
+    np.testing.assert_array_equal(ds.robots[2].odometry, ref.robots[2].odometry)
+    P = E.prepare(ds, 0.5)
+    assert len(P["kf_t"][2]) == len(E.prepare(ref, 0.5)["kf_t"][2])
+    bad = _copy(synth[0], tmp_path / "latin1")
+    (bad / "Robot1_Measurement.dat").write_bytes(b"# caf\xe9\n" + (synth[0] / "Robot1_Measurement.dat").read_bytes())
+    with pytest.raises(MrclamError, match=r"Robot1_Measurement\.dat:1: not UTF-8 text"):
+        load_mrclam(bad)
+
+
+def test_robot_that_saw_nothing_gets_dead_reckoning_and_own_sam(synth, tmp_path):
+    """Every measurement spurious, and nobody sees it: own SAM = dead reckoning, no crash."""
+    bad = _copy(synth[0], tmp_path / "bad")
+    f = bad / "Robot3_Measurement.dat"
+    rows = [ln for ln in f.read_text().splitlines(True)]
+    f.write_text("".join(ln if ln.startswith("#") else " ".join([ln.split()[0], "99"] + ln.split()[2:]) + "\n"
+                         for ln in rows))
+    for r in (1, 2):  # the others' rows observing robot 3 (barcode 41) dropped too
+        g = bad / f"Robot{r}_Measurement.dat"
+        g.write_text("".join(ln for ln in g.read_text().splitlines(True) if "\t 41 \t" not in ln))
+    ds = load_mrclam(bad)
+    assert ds.spurious[3] == len(rows) - 4 and len(ds.robots[2].measurements) == 0
+    P = E.prepare(ds, 0.5)
+    meas = E.team_measurements(P)
+    assert E.linked_robots(meas) == [0, 1]
+    T = [len(t) for t in P["kf_t"]]
+    tp, sol, *_ = E.solve_gated(meas, [NOISE] * 3, [2], "dense")
+    np.testing.assert_allclose(np.asarray(sol.values.poses)[:T[2]], P["kf_local"][2], atol=1e-9)
+    poses, lms = E.ekf_slam_montecarlo(meas, 2, NOISE, pad=E.mc_ekf_pad(meas))
+    np.testing.assert_allclose(poses[:, :2], P["kf_local"][2][:, :2], atol=1e-9)
+    assert np.isnan(lms).all()

@@ -194,6 +194,8 @@ def ekf_slam_montecarlo(meas: TeamMeasurements, robot: int, noise: NoiseParams, 
     slot_obs[ep, slot] = np.arange(rows.size)
     slot_mask[ep, slot] = True
     slot_first[ep, slot] = is_first
+    if rows.size == 0:  # a robot that saw nothing: one masked dummy row (no empty gathers)
+        ep, lm = np.zeros(1, int), np.zeros(1, int)
     layout = SlamLayout(jnp.zeros(3), jnp.zeros((M, 2)), ep.astype(np.int32), lm.astype(np.int32),
                         slot_obs, slot_mask, slot_first, first_ep, 1.0)
     u = jnp.asarray(np.concatenate([meas.controls[robot], np.zeros((Tp - T, 3))]))
@@ -201,6 +203,8 @@ def ekf_slam_montecarlo(meas: TeamMeasurements, robot: int, noise: NoiseParams, 
     inc = body_increment(u, dt)
     cov = jax.vmap(motion_covariance_body, in_axes=(0, 0, None))(u, dt, noise.motion)
     r, b = jnp.asarray(meas.lm_range[rows]), jnp.asarray(meas.lm_bearing[rows])
+    if rows.size == 0:
+        r, b = jnp.ones(1), jnp.zeros(1)
     trial = SlamTrial(jnp.zeros((Tp, 3)), inc, cov, cartesian_observation(r, b),
                       observation_covariance(r, b, noise.sigma_r, noise.sigma_beta))
     if fej not in _MC_EKF:

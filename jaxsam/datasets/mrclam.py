@@ -55,31 +55,54 @@ def _log(msg: str) -> None:
     print(f"[mrclam {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
-def _np(f, *args):
-    """A :mod:`jaxsam.geometry` function on NumPy inputs, its result as NumPy (eager, no jit)."""
-    return np.asarray(f(*(jnp.asarray(a, dtype=jnp.float64) for a in args)))
+_CHUNK = 4096   # rows per compiled call of the SE(2) helpers below (one compile per function)
+_JIT: dict = {}
+
+
+def _np(f, cores, *args):
+    """``f`` (a :mod:`jaxsam.geometry` / :mod:`jaxsam.horizontal.motion` function) on NumPy
+    arrays, its result as NumPy.
+
+    ``cores``: the number of trailing core dimensions of each argument; the leading ones
+    broadcast and are flattened into rows, evaluated in padded chunks of ``_CHUNK`` rows by
+    one jit-compiled ``f`` (eager JAX would compile every primitive for every new length).
+    """
+    args = [np.asarray(a, dtype=np.float64) for a in args]
+    lead = np.broadcast_shapes(*[a.shape[:a.ndim - c] for a, c in zip(args, cores)])
+    flat = [np.broadcast_to(a, lead + a.shape[a.ndim - c:]).reshape((-1,) + a.shape[a.ndim - c:])
+            for a, c in zip(args, cores)]
+    n = flat[0].shape[0]
+    fn = _JIT.setdefault(f, jax.jit(f))
+    out = []
+    for s in range(0, max(n, 1), _CHUNK):
+        part = [x[s:s + _CHUNK] for x in flat]
+        m = part[0].shape[0]
+        part = [np.concatenate([x, np.ones((_CHUNK - m,) + x.shape[1:])]) for x in part]
+        out.append(np.asarray(fn(*part))[:m])
+    res = np.concatenate(out)
+    return res.reshape(lead + res.shape[1:])
 
 
 def _between(a, b):
-    return _np(_between_j, a, b)
+    return _np(_between_j, (1, 1), a, b)
 
 
 def _transform(pose, p):
-    return _np(_transform_j, pose, p)
+    return _np(_transform_j, (1, 1), pose, p)
 
 
 def _increment(v, w, dt):
     """Eq. 4 with ``vlat = 0`` (:func:`jaxsam.horizontal.motion.body_increment`)."""
     v = np.asarray(v, float)
-    return _np(body_increment, np.stack([v, np.zeros_like(v), np.asarray(w, float)], -1), dt)
+    return _np(body_increment, (1, 0), np.stack([v, np.zeros_like(v), np.asarray(w, float)], -1), dt)
 
 
 def _equivalent_control(U, dt):
-    return _np(_equivalent_control_j, U, dt)
+    return _np(_equivalent_control_j, (1, 0), U, dt)
 
 
 def _wrap(a):
-    return _np(wrap_angle, a)
+    return _np(wrap_angle, (0,), a)
 
 
 def odometry_track(odo: np.ndarray):

@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import chi2
+from ._chi2 import chi2
 
 from ..geometry import wrap_angle
 

@@ -307,7 +307,7 @@ def duplicate_pairs(points, cov, in_use, coseen, prob: float = 0.999):
     ``S_ii + S_jj - S_ij - S_ji`` and they were never seen in one scan (``coseen``); each
     landmark takes part in at most one pair per call. Returns ``[(keep, drop), ...]``.
     """
-    from scipy.stats import chi2
+    from ._chi2 import chi2
     ids = np.nonzero(in_use)[0]
     gate = chi2.ppf(prob, 2)
     cand = []
@@ -507,6 +507,9 @@ def oracle_two_vehicles(cfg, data, max_slots: int = 48, nc_max: int = 64, robust
             merge[qi] = hit[0]
     acc = _np(data.cand_valid).astype(bool) & _np(data.cand_true).astype(bool)
     pairs = rdv.mutual_pairs(data.cand_vehicle, data.cand_time, data.cand_range, acc, 1e6)
+    if len(pairs) == 0:
+        raise ValueError("oracle_two_vehicles: the simulated run has no true mutual rendezvous "
+                         "(too few steps for the vehicles to meet; jaxsam association --steps)")
     i, j = pairs[0]
     tt = int(_np(data.cand_time)[i])
     from ..horizontal.csam import anchor_from_rendezvous

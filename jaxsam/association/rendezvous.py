@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy.stats import chi2
+from ._chi2 import chi2
 
 from ..horizontal.csam import anchor_from_rendezvous
 from ..horizontal.observation import cartesian_observation, observation_covariance, observe_rendezvous

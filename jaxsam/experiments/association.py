@@ -59,11 +59,22 @@ def run(args) -> int:
     from ..simulation.association import AssociationScenario, make_association_layout, simulate_association
     from ..simulation.two_vehicles import Scenario
 
-    out = out_dir(args.out)
+    bad = [r for r in args.rates if not 0.0 <= r < 1.0]
+    if bad or not 0.0 <= args.p_miss < 1.0 or args.clutter < 0:
+        raise ValueError(f"--rates must be in [0, 1) (got {bad}), --p-miss in [0, 1), --clutter >= 0")
     base = Scenario(num_steps=args.steps, num_landmarks=args.landmarks, max_rendezvous=10, slip_vehicle=-1)
     cfgs = {r: AssociationScenario(base=base, outlier_rate=r, clutter_per_scan=args.clutter, p_miss=args.p_miss)
             for r in args.rates}
-    layouts = {r: make_association_layout(c) for r, c in cfgs.items()}
+    try:
+        layouts = {r: make_association_layout(c) for r, c in cfgs.items()}
+    except ValueError as e:
+        if "vehicle_like_fraction" not in str(e):
+            raise
+        raise ValueError(f"--landmarks {args.landmarks} / --steps {args.steps}: no landmark of the "
+                         "vehicle's size is ever seen, so no spurious rendezvous can be made for "
+                         f"--rates {max(args.rates)}; raise --landmarks or --steps, or lower "
+                         "--rates") from None
+    out = out_dir(args.out)
     per_rate = {r: [] for r in args.rates}
     keep = None
     timings = {"submaps_s": 0.0, "joint_s": 0.0, "oracle_s": 0.0}

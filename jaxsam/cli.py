@@ -237,6 +237,44 @@ class deferred_interrupts:
         return False
 
 
+def run_interruptibly(fn, *args, grace_s: float = 1.0):
+    """``fn(*args)`` (an XLA compile or a compiled call) in a worker thread, so that Ctrl-C is
+    seen at once: the main thread waits in 50 ms steps, and after an interrupt it gives the
+    call ``grace_s`` seconds to finish (then ``KeyboardInterrupt``, exit 130 through
+    :func:`main`) before leaving at once with exit code 130 (nothing is half-written: outputs
+    are written only after the solve, atomically). Outside :func:`main` (a library call, a
+    thread) it simply calls ``fn``.
+    """
+    import signal
+    import threading
+    import time
+
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) != _Interrupts.handler):
+        return fn(*args)
+    box = {}
+
+    def work():
+        try:
+            box["out"] = fn(*args)
+        except BaseException as e:  # re-raised in the main thread
+            box["err"] = e
+
+    worker = threading.Thread(target=work, name="jaxsam-xla", daemon=True)
+    with deferred_interrupts():
+        worker.start()
+        deadline = None
+        while worker.is_alive():
+            worker.join(0.05)
+            if _Interrupts.pending and deadline is None:
+                deadline = time.monotonic() + grace_s
+            if deadline is not None and worker.is_alive() and time.monotonic() > deadline:
+                _hard_exit("interrupted: the running XLA call was abandoned")
+    if "err" in box:
+        raise box["err"]
+    return box["out"]
+
+
 def _hard_exit(msg: str, code: int = EXIT_INTERRUPTED):
     """Print ``msg``, flush, and leave without interpreter teardown (no XLA thread races)."""
     try:
@@ -310,4 +348,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    # run the imported module's main, so that jaxsam.cli has one copy (its SIGINT state)
+    from jaxsam.cli import main as _main
+
+    raise SystemExit(_main())

@@ -66,14 +66,16 @@ def solve_graph(graph, solver, chunk_iters: int | None = None):
     return solve_chunked(graph.problem, graph.values, solver, chunk_iters)
 
 
-def solve_chunked(problem, values, solver, chunk_iters: int = 10):
+def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None):
     """:func:`jaxsam.horizontal.solve` in chunks of ``chunk_iters`` iterations, warm-started.
 
     One compiled call (the solver with ``max_iters = chunk_iters``) serves every chunk; the
     loop stops when a chunk converges or fails, or after ``solver.max_iters`` iterations in all
-    (rounded up to whole chunks). Between chunks a pending Ctrl-C is raised as
-    ``KeyboardInterrupt`` (:class:`jaxsam.cli.deferred_interrupts`). Gauss-Newton gives the
+    (rounded up to whole chunks). Each call runs through :func:`jaxsam.cli.run_interruptibly`:
+    under ``jaxsam`` a Ctrl-C ends the run within about a second (exit 130). Gauss-Newton gives the
     same iterates as one call; Levenberg-Marquardt restarts its damping at each chunk.
+    ``progress(stage, iterations, cost, seconds)`` is called once with ``"compiled"`` (seconds:
+    the compile time) and after every chunk with ``"chunk"`` (seconds since the first chunk).
     Returns ``(Solution, compile_s, solve_s)``, ``iterations`` summed over the chunks.
     """
     import dataclasses
@@ -81,24 +83,26 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10):
     import equinox as eqx
     import jax
 
-    from ..cli import deferred_interrupts
+    from ..cli import run_interruptibly
     from ..horizontal import MAX_ITERS, Solution, solve
 
     if chunk_iters < 1:
         raise ValueError(f"--chunk-iters must be >= 1, got {chunk_iters}")
     chunk = dataclasses.replace(solver, max_iters=min(int(chunk_iters), solver.max_iters))
     t0 = time.perf_counter()
-    with deferred_interrupts():
-        compiled = eqx.filter_jit(solve).lower(problem, values, chunk).compile()
+    compiled = run_interruptibly(lambda: eqx.filter_jit(solve).lower(problem, values, chunk).compile())
     compile_s = time.perf_counter() - t0
+    if progress is not None:
+        progress("compiled", 0, float("nan"), compile_s)
     t0 = time.perf_counter()
     total, initial, v = 0, None, values
     while True:
-        with deferred_interrupts():
-            sol = jax.block_until_ready(compiled(problem, v, chunk))
+        sol = run_interruptibly(lambda: jax.block_until_ready(compiled(problem, v, chunk)))
         total += int(sol.iterations)
         initial = sol.initial_cost if initial is None else initial
         v = sol.values
+        if progress is not None:
+            progress("chunk", total, float(sol.cost), time.perf_counter() - t0)
         if int(sol.status) != MAX_ITERS or total >= solver.max_iters:
             break
     return (Solution(v, sol.cost, initial, jax.numpy.asarray(total), sol.status), compile_s,

@@ -201,6 +201,19 @@ def _check_outputs(args) -> None:
             raise OutputError(f"--out-dir {d}: {up} is not writable")
 
 
+def _progress(stage, iterations, cost, elapsed):
+    """stderr: the compile time once, then a line per chunk at most every 2 s."""
+    if stage == "compiled":
+        print(f"jaxsam solve: compiled in {elapsed:.2f} s", file=sys.stderr, flush=True)
+    elif elapsed - _progress.last >= 2.0:
+        _progress.last = elapsed
+        print(f"jaxsam solve: {iterations} iterations, chi2 {cost:.9g}, {elapsed:.1f} s",
+              file=sys.stderr, flush=True)
+
+
+_progress.last = 0.0
+
+
 def _exit_code(results) -> int:
     from ..cli import EXIT_NOT_CONVERGED, EXIT_SOLVE_FAILED
 
@@ -237,7 +250,8 @@ def run(args) -> int:
         print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
               f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
               file=sys.stderr)
-        sol, compile_s, solve_s = solve_graph(g, solver, args.chunk_iters)
+        sol, compile_s, solve_s = solve_chunked(g.problem, g.values, solver, args.chunk_iters,
+                                                progress=_progress)
         report = {"file": g.path, "method": args.method,
                   "linear_solver": type(solver.linear_solver).__name__,
                   **_result(sol), "compile_s": compile_s, "solve_s": solve_s}

@@ -314,8 +314,8 @@ def _run_guarded(name: str, run, args, debug: bool, hard: bool = False) -> int:
               file=sys.stderr, flush=True)
         return EXIT_ERROR
     finally:
-        if installed is not None:
-            signal.signal(signal.SIGINT, installed)
+        if installed is not None:  # the console script: a late Ctrl-C exits 130 at once
+            signal.signal(signal.SIGINT, (lambda *a: _hard_exit("interrupted")) if hard else installed)
             if hasattr(signal, "setitimer"):
                 signal.setitimer(signal.ITIMER_REAL, 0)
         _Interrupts.depth, _Interrupts.pending = 0, False

@@ -195,8 +195,11 @@ def test_gauge_and_fix():
 
 def test_edge_only_file_initialised_along_odometry(tmp_path):
     text = "EDGE_SE2 0 1 1 0 0.5 1 0 0 1 0 1\nEDGE_SE2 2 1 0.3 0.2 -0.4 1 0 0 1 0 1\n"
-    with pytest.raises(G2oError, match=r"e\.g2o:1: EDGE_SE2 refers to unknown vertex id 0"):
+    with pytest.raises(G2oError, match=r"e\.g2o:1: the file has edges but no VERTEX lines.*"
+                                       r"--init odometry or --init spanning-tree"):
         _parse(text, name="e.g2o")
+    with pytest.raises(G2oError, match=r"e\.g2o:2: EDGE_SE2 refers to unknown vertex id 0"):
+        _parse("VERTEX_SE2 1 0 0 0\n" + text, name="e.g2o")
     g = _parse(text, name="e.g2o", missing_vertices="odometry")
     assert g.pose_ids.tolist() == [0, 1, 2]
     x1 = _t2v(_T(0, 0, 0) @ _T(1, 0, 0.5))

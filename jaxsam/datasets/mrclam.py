@@ -503,10 +503,10 @@ def solve_timed(problem, values, solver):
     compile_s = 0.0
     if key not in _COMPILED:
         t = time.perf_counter()
-        _COMPILED[key] = _solve_jit.lower(problem, values, solver).compile()
+        _COMPILED[key] = _solve_jit.lower(problem, values, solver, None).compile()  # no adjoint
         compile_s = time.perf_counter() - t
     t = time.perf_counter()
-    sol = _COMPILED[key](problem, values, solver)
+    sol = _COMPILED[key](problem, values, solver, None)
     jax.block_until_ready(sol.values)
     return sol, time.perf_counter() - t, compile_s
 

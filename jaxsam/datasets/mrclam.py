@@ -392,7 +392,7 @@ def noise_from_residuals(meas: TeamMeasurements, solver="auto"):
     s0, _, _ = solve_timed(tp0.problem, tp0.init, lm_solver(solver, tp0.problem))
 
     def scale(gs):
-        c = sum(float(jnp.sum(g.whitened(s0.values.poses, s0.values.points) ** 2)) for g in gs)
+        c = sum(float(jnp.sum(g.whitened(s0.values) ** 2)) for g in gs)
         return np.sqrt(c / max(sum(g.size * g.dim for g in gs), 1))
 
     groups = tp0.problem.groups

@@ -288,3 +288,16 @@ def test_no_private_imports_across_packages():
                 continue
             bad += [f"{f.relative_to(ROOT)}: {n}" for n in names if n.startswith("_") and not n.startswith("__")]
     assert not bad, bad
+
+
+def test_g2o_export_round_trip_and_untagged_kind(ring_solution, problem):
+    from jaxsam.io.g2o import parse_g2o, problem_to_g2o
+    p, sol = ring_solution
+    back = parse_g2o(problem_to_g2o(p, sol.values))
+    np.testing.assert_allclose(float(hz.cost(back.problem, back.values)), float(sol.cost), rtol=1e-12)
+    assert np.asarray(back.problem.fixed_poses).tolist() == np.asarray(p.fixed_poses).tolist()
+    with pytest.raises(ValueError, match="g2o has no vertex type for test_range_bias"):
+        problem_to_g2o(problem, INIT)
+    q = make_problem(T, 0, [gps(GPS_IDS, measurement=GPS_Z, sigmas=[0.2, 0.2])])
+    with pytest.raises(ValueError, match="factor kind 'test_gps' has no g2o tag"):
+        problem_to_g2o(q, Values(INIT.poses, jnp.zeros((0, 2))))

@@ -39,7 +39,8 @@ import numpy as np
 
 from ..horizontal.factors import FactorGroup
 from .errors import InputError
-from ..horizontal.problem import Problem, Values, cost
+from ..horizontal.problem import Layout, Problem, Values, cost, gauge_from_graph
+from ..horizontal.variables import Point2, Pose2
 
 __all__ = ["G2oGraph", "G2oError", "read_g2o", "parse_g2o", "write_g2o", "format_g2o",
            "g2o_chi2", "to_gtsam", "from_gtsam", "gtsam_error_from_g2o"]
@@ -338,21 +339,22 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
         detail = ", ".join(f"{t}: {c}" for t, c in sorted(unknown.items()))
         warnings.warn(f"{name}: skipped {total} records of unknown type ({detail})", stacklevel=3)
 
-    # the gauge rule of make_problem (built here without its per-shape JAX compiles)
     if gauge not in ("auto", "none"):
         raise ValueError(f"parse_g2o: gauge must be 'auto' or 'none', got {gauge!r}")
     note = ""
-    has_prior = any(g.kind == "prior" for g in groups)
-    if gauge == "auto" and not has_prior and not fixed_p.any() and pid.size:
-        fixed_p[0] = True
-        note = "no prior and no fixed variable: holding pose 0 fixed (gauge)"
-        warnings.warn(f"{name}: jaxsam: {note} (g2o id {int(pid[0])})", stacklevel=3)
     if lonely.size:
         warnings.warn(f"{name}: {lonely.size} vertices are in no edge and are held fixed "
                       f"(ids {', '.join(map(str, lonely[:10].tolist()))}"
                       f"{', ...' if lonely.size > 10 else ''})", stacklevel=3)
         fixed_p |= ~used_p
         fixed_l |= ~used_l
+    if gauge == "auto":
+        # the gauge rule of make_problem: one fixed pose per component with no FIX or prior
+        lay = Layout((Pose2, Point2), (int(pid.size), int(lid.size)))
+        (fixed_p, fixed_l), notes = gauge_from_graph(lay, groups, [fixed_p, fixed_l])
+        note = "; ".join(notes)
+        for n_ in notes:
+            warnings.warn(f"{name}: jaxsam: {n_}", stacklevel=3)
     _warn_components(name, groups, fixed_p, fixed_l)
     problem = Problem(groups=tuple(groups), num_poses=int(pid.size), num_points=int(lid.size),
                       fixed_poses=_dev(fixed_p), fixed_points=_dev(fixed_l), gauge_note=note)
@@ -791,3 +793,41 @@ def gtsam_error_from_g2o(e):
     a = np.where(small, 1.0 - th ** 2 / 12.0, h / np.tan(np.where(small, 1.0, h)))
     x, y = e[..., 0], e[..., 1]
     return np.stack([a * x + h * y, -h * x + a * y, th], -1)
+
+
+def problem_to_g2o(problem: Problem, values: Values) -> str:
+    """A problem and its values as g2o text: ``VERTEX_SE2`` / ``VERTEX_XY`` (ids: poses
+    ``0..N-1``, points ``N..N+M-1``), one edge per factor of a kind with a g2o tag
+    (``between`` -> ``EDGE_SE2``, ``point`` -> ``EDGE_SE2_XY``, ``prior`` ->
+    ``EDGE_PRIOR_SE2``; information ``W^T W`` upper-triangular, row-major, times the
+    weight squared), and ``FIX`` for fixed variables. Masked factors (weight 0) are left out.
+
+    Raises:
+        ValueError: a factor kind with no g2o tag (e.g. a user-declared kind), a variable type
+            g2o cannot hold, or a robust kernel (g2o files carry none).
+    """
+    lay = problem.layout
+    if any(c for c in lay.counts[2:]):
+        names = [t.name for t, c in zip(lay.types[2:], lay.counts[2:]) if c]
+        raise ValueError(f"problem_to_g2o: g2o has no vertex type for {', '.join(names)}")
+    N = problem.num_poses
+    lines = [f"VERTEX_SE2 {i} {x!r} {y!r} {t!r}" for i, (x, y, t) in enumerate(np.asarray(values.poses).tolist())]
+    lines += [f"VERTEX_XY {N + i} {x!r} {y!r}" for i, (x, y) in enumerate(np.asarray(values.points).tolist())]
+    for g in problem.groups:
+        tag = g.spec.g2o
+        if tag is None:
+            raise ValueError(f"problem_to_g2o: factor kind {g.kind!r} has no g2o tag "
+                             "(declare it with @factor(..., g2o='TAG') if g2o has one)")
+        if g.robust is not None:
+            raise ValueError(f"problem_to_g2o: {g.kind} factors have a robust kernel, which g2o files do not carry")
+        ids = [np.asarray(i) + (N if t is Point2 else 0) for t, i in zip(g.variable_types, g.indices)]
+        W = np.asarray(g.sqrt_info) * np.asarray(g.weight)[:, None, None]
+        info = np.einsum("kji,kjl->kil", W, W)
+        iu = np.triu_indices(g.dim)
+        for k in np.flatnonzero(np.asarray(g.weight) != 0):
+            vals = " ".join(repr(float(v)) for v in np.asarray(g.measurement[k]).reshape(-1))
+            inf = " ".join(repr(float(v)) for v in info[k][iu])
+            lines.append(f"{tag} {' '.join(str(int(a[k])) for a in ids)} {vals} {inf}")
+    for t, f, o in ((Pose2, problem.fixed_poses, 0), (Point2, problem.fixed_points, N)):
+        lines += [f"FIX {o + int(i)}" for i in np.flatnonzero(np.asarray(f))]
+    return "\n".join(lines) + "\n"

@@ -465,13 +465,13 @@ def lm_solver(linear: str, problem=None):
 
     ``auto``: the chain + Schur solver (a robot's own SAM: one chain, a border of landmarks)
     unless its border Schur complement is expensive, as with the rendezvous of five robots,
-    then matrix-free PCG (:func:`jaxsam.experiments.solve.make_solver` with no dense range).
+    then matrix-free PCG (:func:`jaxsam.horizontal.auto.make_solver` without dense Cholesky).
     """
-    from ..experiments.solve import make_solver
+    from ..horizontal.auto import LINEAR_SOLVERS, make_solver
 
-    if linear not in ("auto", "dense", "chain", "pcg"):
-        raise ValueError(f"mrclam: unknown linear solver {linear!r} (dense, chain, pcg, auto)")
-    return make_solver("lm", 60, linear, problem, dense_max=0)
+    if linear not in LINEAR_SOLVERS:
+        raise ValueError(f"mrclam: unknown linear solver {linear!r} ({', '.join(LINEAR_SOLVERS)})")
+    return make_solver("lm", 60, linear, problem, dense=False)
 
 
 def _padded(tp, pad):

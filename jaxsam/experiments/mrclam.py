@@ -76,7 +76,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robot subjects to use (default: all with odometry)")
     parser.add_argument("--train-fraction", type=float, default=0.2,
                         help="fraction of each robot's keyframes whose ground truth sets the noise")
-    parser.add_argument("--linear-solver", choices=("auto", "dense", "chain", "pcg"), default="auto",
+    parser.add_argument("--linear-solver", choices=("auto", "dense", "chain", "sparse", "pcg"), default="auto",
                         help="linear solver of the Levenberg-Marquardt step (auto: chain, or pcg "
                         "when the chain's border is expensive, as with five robots' rendezvous)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

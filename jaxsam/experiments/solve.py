@@ -36,6 +36,7 @@ from pathlib import Path
 
 from ..datasets.g2o import (solution_report as _result, solve_chunked, solve_graph,  # noqa: F401
                              solve_graphs, structure_difference, timed_compiled as _timed_compiled)
+from ..horizontal.auto import LINEAR_SOLVERS, make_solver  # noqa: F401  (re-exported)
 from ._common import write_json
 
 __all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "solve_chunked",
@@ -69,11 +70,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Gauss-Newton or Levenberg-Marquardt (default lm)")
     parser.add_argument("--max-iters", type=int, default=100,
                         help="maximum iterations (linear solves), default 100")
-    parser.add_argument("--linear-solver", default="auto", choices=("auto", "dense", "chain", "pcg"),
+    parser.add_argument("--linear-solver", default="auto", choices=LINEAR_SOLVERS,
                         help="linear solver of the step: dense (Cholesky of the normal matrix), "
                         "chain (block-tridiagonal odometry chain + Schur complement of the border), "
-                        "pcg (block-Jacobi conjugate gradients); auto (default): dense up to "
-                        "%d variables, above it chain when its border is small, else pcg" % _DENSE_MAX)
+                        "sparse (supernodal sparse Cholesky), pcg (block-Jacobi conjugate "
+                        "gradients); auto (default): a cost model on the file's structure "
+                        "(jaxsam.horizontal.choose_linear_solver)")
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
                         help="edges to vertex ids no VERTEX line defines: an error (default), or "
                         "create the vertices along the EDGE_SE2 spanning tree")
@@ -90,75 +92,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # ---------------------------------------------------------------------------------------
-
-_DENSE_MAX = 3000
-_CHAIN_FLOPS_MAX = 5e8   # ChainSchur's Schur complement, ~3 S b^2 + b^3 / 3 flops per step
-
-
-def _chain_schur():
-    """``jaxsam.horizontal.structured.ChainSchur`` if this version has it, else ``None``."""
-    try:
-        from ..horizontal.structured import ChainSchur
-    except ImportError:
-        return None
-    return ChainSchur
-
-
-def _chain_flops(ls) -> float:
-    """Flops of one ChainSchur step: the border Schur complement and its Cholesky."""
-    S, b = ls.num_chain, ls.num_border
-    return 3.0 * S * b * b + b ** 3 / 3.0
-
-
-def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None,
-                dense_max: int | None = None):
-    """The nonlinear solver object for ``method`` with the chosen linear solver.
-
-    Args:
-        linear_solver: ``"dense"`` (``DenseCholesky``), ``"chain"`` (``ChainSchur``,
-            block-tridiagonal odometry chain + dense Schur complement of the border; built
-            from ``problem``), ``"auto"`` (dense up to 3000 variables; above, chain if its
-            Schur complement costs at most ``_CHAIN_FLOPS_MAX`` flops per step, i.e. a
-            small border such as two-vehicle C-SAM's, else pcg), ``"pcg"``
-            (``BlockJacobiPCG``, matrix-free conjugate gradients), or a linear-solver object.
-        problem: the problem (needed for ``"chain"`` and ``"auto"``).
-        dense_max: ``"auto"`` uses dense Cholesky up to this many variables (default 3000).
-    """
-    from ..horizontal import BlockJacobiPCG, DenseCholesky, GaussNewton, LevenbergMarquardt
-
-    if isinstance(linear_solver, str):
-        name = "chain" if linear_solver == "structured" else linear_solver
-        if name not in ("auto", "dense", "chain", "pcg"):
-            raise ValueError(f"unknown linear solver {linear_solver!r} (dense, chain, pcg, auto)")
-        cls = _chain_schur()
-        if name == "chain" and problem is None:
-            raise ValueError("make_solver: the chain linear solver needs the problem")
-        if name == "chain" and cls is None:
-            raise ValueError("--linear-solver chain: jaxsam.horizontal.structured.ChainSchur "
-                             "is not available in this version")
-        ls = None
-        if name == "auto":
-            n = 0 if problem is None else problem.num_variables
-            name = "dense"
-            if n > (_DENSE_MAX if dense_max is None else dense_max):
-                ls = cls(problem) if cls is not None else None
-                name = "chain" if ls is not None and _chain_flops(ls) <= _CHAIN_FLOPS_MAX else "pcg"
-        if name == "dense":
-            ls = DenseCholesky()
-        elif name == "pcg":
-            ls = BlockJacobiPCG()
-        elif ls is None:
-            ls = cls(problem)
-    else:
-        ls = linear_solver
-    if max_iters < 1:
-        raise ValueError(f"--max-iters must be >= 1, got {max_iters}")
-    if method == "gn":
-        return GaussNewton(max_iters=max_iters, linear_solver=ls)
-    if method == "lm":
-        return LevenbergMarquardt(max_iters=max_iters, linear_solver=ls)
-    raise ValueError(f"unknown method {method!r} (gn or lm)")
-
 
 def _read(path, args):
     from ..io import read_g2o

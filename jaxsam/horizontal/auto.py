@@ -29,7 +29,8 @@ from .linear import DenseCholesky
 from .sparse import SparseCholesky
 from .structured import ChainSchur
 
-__all__ = ["choose_linear_solver", "solver_costs", "SolverCost"]
+__all__ = ["choose_linear_solver", "solver_costs", "SolverCost", "linear_solver_by_name", "make_solver",
+           "LINEAR_SOLVERS"]
 
 # rates (seconds), 2-core x86 CPU, XLA CPU backend, float64. Provisional: dense from
 # SOLVER-NOTES (n = 600 / 1500 / 3000: 6.5 / 7.5 / 16 GFlop/s), PCG from the g2o_files table,
@@ -112,3 +113,47 @@ def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense"
     if not costs:
         return BlockJacobiPCG()
     return costs[0].solver
+
+
+LINEAR_SOLVERS = ("auto", "dense", "chain", "sparse", "pcg")
+
+
+def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
+    """A linear solver from its command-line name (``LINEAR_SOLVERS``).
+
+    ``"auto"`` is :func:`choose_linear_solver` (``dense=False`` leaves dense Cholesky out);
+    ``"chain"`` and ``"sparse"`` analyse ``problem``'s structure.
+
+    Raises:
+        ValueError: an unknown name, or a structured solver asked for without a problem.
+    """
+    name = "chain" if name == "structured" else name
+    if name not in LINEAR_SOLVERS:
+        raise ValueError(f"unknown linear solver {name!r} ({', '.join(LINEAR_SOLVERS)})")
+    if name in ("auto", "chain", "sparse") and problem is None:
+        raise ValueError(f"the {name} linear solver needs the problem (its structure)")
+    if name == "dense":
+        return DenseCholesky()
+    if name == "pcg":
+        return BlockJacobiPCG()
+    if name == "chain":
+        return ChainSchur(problem)
+    if name == "sparse":
+        return SparseCholesky(problem)
+    cands = ("dense", "chain", "sparse", "pcg") if dense else ("chain", "sparse", "pcg")
+    return choose_linear_solver(problem, candidates=cands)
+
+
+def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None, *,
+                dense: bool = True):
+    """The nonlinear solver for ``method`` (``"gn"`` or ``"lm"``) with ``max_iters`` and the
+    linear solver named ``linear_solver`` (:func:`linear_solver_by_name`) or given as an object."""
+    from .solver import GaussNewton, LevenbergMarquardt
+    ls = linear_solver_by_name(linear_solver, problem, dense=dense) if isinstance(linear_solver, str) else linear_solver
+    if int(max_iters) < 1:
+        raise ValueError(f"--max-iters must be >= 1, got {max_iters}")
+    if method == "gn":
+        return GaussNewton(max_iters=int(max_iters), linear_solver=ls)
+    if method == "lm":
+        return LevenbergMarquardt(max_iters=int(max_iters), linear_solver=ls)
+    raise ValueError(f"unknown method {method!r} (gn or lm)")

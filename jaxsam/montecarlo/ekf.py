@@ -19,8 +19,9 @@ pose and the landmark's estimate at its initialisation. Residuals use the curren
 estimates. This keeps the unobservable directions (global translation and rotation) of the
 linearised system, which the standard EKF loses (it gains spurious heading information).
 
-:func:`kalman_predict` / :func:`kalman_update` are the generic steps used inside; they are
-exact Kalman-filter steps for linear models.
+:func:`kalman_predict` / :func:`kalman_update` are re-exported from :mod:`jaxsam.filters.kalman`;
+the batched update below goes through its :func:`~jaxsam.filters.kalman.condition` (the one
+Kalman update the vertical EKF uses too), exact Kalman steps for linear models.
 """
 
 from __future__ import annotations
@@ -31,42 +32,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..filters.kalman import condition, kalman_predict, kalman_update
 from ..geometry import compose, inverse_transform_point, rotation, transform_point, wrap_angle
 
 __all__ = ["kalman_predict", "kalman_update", "ekf_slam", "FilterState", "default_outputs", "repeat_slots"]
-
-
-def kalman_predict(mean, cov, F, Q, new_mean=None):
-    """``(F m, F P F^T + Q)``; ``new_mean`` overrides ``F m`` (the EKF's ``f(m)``)."""
-    m = F @ mean if new_mean is None else new_mean
-    P = F @ cov @ F.T + Q
-    return m, 0.5 * (P + P.T)
-
-
-def kalman_update(mean, cov, innovation, H, R, mask=None):
-    """Batched Kalman update.
-
-    Args:
-        innovation: ``(q,)`` ``z - h(m)``; H ``(q, n)``; R ``(q, q)``.
-        mask: ``(q,)`` 1 for real rows, 0 for padding (those rows get ``H = 0``, ``nu = 0``
-            and an identity noise block, so they change nothing).
-
-    Returns:
-        ``(mean, cov, nis)`` with ``nis = nu^T S^-1 nu``.
-    """
-    if mask is not None:
-        H = H * mask[:, None]
-        innovation = innovation * mask
-        R = R * mask[:, None] * mask[None, :] + jnp.diag(1.0 - mask)
-    PHt = cov @ H.T
-    S = H @ PHt + R
-    S = 0.5 * (S + S.T)
-    c = jax.scipy.linalg.cho_factor(S, lower=True)
-    K = jax.scipy.linalg.cho_solve(c, PHt.T).T
-    m = mean + K @ innovation
-    P = cov - K @ S @ K.T
-    nis = innovation @ jax.scipy.linalg.cho_solve(c, innovation)
-    return m, 0.5 * (P + P.T), nis
 
 
 class FilterState(NamedTuple):
@@ -188,13 +157,9 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         S = S + _block_diag(Rz * a + jnp.eye(2)[None] * (1.0 - a))
         S = 0.5 * (S + S.T)
         nu = ((z - zhat) * act[:, None]).reshape(-1)
-        c = jax.scipy.linalg.cho_factor(S, lower=True)
-        Kt = jax.scipy.linalg.cho_solve(c, PHt.T)           # (2V, n) = K^T
-        m = m + Kt.T @ nu
-        P = P - PHt @ Kt
-        nis = nu @ jax.scipy.linalg.cho_solve(c, nu)
-        m = m.at[2].set(wrap_angle(m[2]))
-        return FilterState(m, 0.5 * (P + P.T), state.prev_pred, state.first_lm), nis, 2.0 * jnp.sum(act)
+        up = condition(m, P, PHt, S, nu)                    # P - K (P H^T)^T
+        m = up.mean.at[2].set(wrap_angle(up.mean[2]))
+        return FilterState(m, up.cov, state.prev_pred, state.first_lm), up.nis, 2.0 * jnp.sum(act)
 
     def augment(state, oi, new, z, Rz):
         """First sightings (slots ``new`` = 1): add the landmarks to the state. Their rows and

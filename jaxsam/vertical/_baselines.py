@@ -18,8 +18,12 @@ import numpy as np
 from jaxtyping import Array, Float
 
 from . import _model as M
-from ._filter import (FilterConfig, FilterInputs, Grid, Prior, _pack, _read, _unpack, _write,
-                      default_prior, initial_grid)
+from ._filter import FilterConfig, FilterInputs, Prior, default_prior
+from ._grid import Grid, initial_grid
+from ._grid import pack as _pack
+from ._grid import read as _read
+from ._grid import unpack as _unpack
+from ._grid import write as _write
 from ._model import Vehicle
 
 

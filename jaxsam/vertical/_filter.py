@@ -1,36 +1,43 @@
 """The vertical EKF (paper section IV.B-C, Fig. 12) as one ``jax.lax.scan`` over time.
 
-Per step (Fig. 12): fetch the ground under the wheels and at the laser hits from the grid
-carried through the scan, predict (odometry, grid slopes), update with both lasers'
-centre-beam ranges and eq. 22 pseudo-measurements, the IMU pitch, the gyro rate, the
-rear-wheel height of eq. 23 and the grid heights at the hit points, gate every measurement
-group on its normalised innovation squared (NIS), and store the filtered ground states back
-into the grid.
+The scan body is four pure functions on a named :class:`FilterState` carry (dynamax's
+shape), then a store into the ground grid (:mod:`._grid`):
 
-Gating (paper: "if the innovation is too large, increase the uncertainty and redo the
-prediction"): when a laser or grid group fails its chi-square gate, the predicted ground
-covariance of that laser's element is inflated by ``FilterConfig.irregularity_*`` and the
-update is redone; the step is flagged as a surface irregularity for that laser. An IMU,
-gyro or rear-wheel gate inflates the robot angles and rates instead (a bump), so good
-sensors are not locked out. Groups that still fail the gate after the redo are skipped
-(flagged). Inputs that are NaN, not positive, or whose beam cannot meet the ground, are
-skipped and flagged as invalid. A laser whose element is lost (rejected several steps in a
-row, or its predicted beam misses the element's ground line) is re-initialised from its
-range (``FilterConfig.reacquire_after``), flagged as irregular.
+1. :func:`predict`: fetch the ground under the wheels from the grid, propagate the state
+   (odometry, grid slopes; :func:`jaxsam.vertical._model.predict_state`) and its covariance.
+2. :func:`reacquire`: a laser whose predicted beam meets its element at a grazing angle
+   (below ``FilterConfig.min_incidence``) or not at all, whose range jumped (the hit point
+   moved more than ``FilterConfig.jump_distance`` from the predicted one: the beam passed a
+   crest), or that was rejected several steps in a row, gets its ground element
+   re-initialised from the range like a new landmark in EKF SLAM: mean from the range and
+   the predicted pitch, covariance through the Jacobian (pitch, suspension and range
+   errors, the beam footprint; slope reset). That range is then *not* used as a
+   measurement: the update is rejected.
+3. :func:`gate`: the measurement groups' normalised innovation squared (NIS). A laser or
+   grid group beyond its chi-square gate inflates its element's predicted covariance (paper:
+   "increase the uncertainty and redo the prediction": a surface irregularity); an IMU,
+   gyro or rear-wheel one inflates the robot angles (a bump). Then every group still beyond
+   the gate has its noise inflated until its NIS equals the gate ("inflate to the gate", a
+   Huber-like robust kernel: bounded influence, Gaussian inside the gate). **Nothing is
+   skipped**: the IMU and gyro always observe the attitude. Both steps use smooth weights
+   (a logistic step and a softplus of the NIS over the gate, width
+   ``FilterConfig.gate_softness``), so the filter output and its NLL are smooth functions of
+   the noise parameters; the gating decisions have no jumps for ``jax.grad`` to miss.
+4. :func:`update`: one Joseph-form Kalman update (:func:`jaxsam.filters.kalman.condition`,
+   shared with EKF SLAM) with the IMU bias a Schmidt consider state while moving.
+
+Lost track: when the IMU's NIS stays beyond its gate for ``FilterConfig.reinit_after``
+seconds the filter has lost its pitch; it re-initialises the robot block from the IMU
+and gyro, forces every element to be reacquired, and flags the step (``Flags.reinit``).
+The truth-based detector for experiments is :func:`jaxsam.vertical.lost_track`.
 
 The innovation negative log-likelihood ``sum_k 0.5 (nu' S^-1 nu + log det 2 pi S)`` over
-the used rows is returned with the estimates; it is a smooth function of the noise
-parameters for fixed gating decisions, so ``jax.grad`` of it is what the tuning code needs.
-
-The grid is one-dimensional along the driven path (cells of ``grid_resolution`` m in the
-odometry coordinate): the filter estimate for a scan line applies to the whole line
-(paper section IV.B); the 2D traversability grid is built from the scans elsewhere.
+the used rows (``S`` with the robust inflation) is returned with the estimates.
 """
 
 from __future__ import annotations
 
 import math
-import statistics
 from typing import NamedTuple
 
 import equinox as eqx
@@ -39,18 +46,17 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 
+from ..filters.kalman import condition
+from ..montecarlo.chi2 import chi2_quantile
+from . import _grid
 from . import _model as M
+from ._grid import Grid, initial_grid
 from ._model import DEG, NoiseParams, StepInput, Vehicle
 
 
 def chi2_gate(p: float, dof: int) -> float:
-    """Chi-square quantile for 1 or 2 degrees of freedom, closed form (Python floats)."""
-    if dof == 1:
-        z = statistics.NormalDist().inv_cdf(0.5 * (1.0 + p))
-        return z * z
-    if dof == 2:
-        return -2.0 * math.log1p(-p)
-    raise ValueError(f"chi2_gate: only 1 or 2 dof, got {dof}")
+    """Chi-square quantile (Python float) through :func:`jaxsam.montecarlo.chi2.chi2_quantile`."""
+    return float(chi2_quantile(p, dof))
 
 
 class FilterInputs(NamedTuple):
@@ -98,16 +104,17 @@ def make_inputs(dx, ranges, imu_pitch, gyro_rate, dt, n_lasers: int | None = Non
 
 
 class Prior(NamedTuple):
-    """Initial state at step -1 (before the first measurement) and the known start patch.
+    """Initial state at step -1 (before the first measurement) and the start patch.
 
     Attributes:
         mean: ``(n,)`` state mean.
         cov: ``(n, n)`` state covariance.
         x_front: along-track position of the front-wheel contact (m).
         z_front: its absolute height (m), the height datum of the run.
-        patch_sigma: std of the known level patch under the vehicle (m), written into the
-            grid from the rear wheel to the front wheel; this is what makes the IMU bias
-            observable at the start.
+        patch_sigma: std of the start patch's height relative to the front wheel (m),
+            written into the grid from the rear wheel to the front wheel; small on a known
+            level start (this is what makes the IMU bias observable at rest).
+        patch_slope_sigma: std of the patch's slope.
     """
 
     mean: Float[Array, "n"]
@@ -115,17 +122,20 @@ class Prior(NamedTuple):
     x_front: Float[Array, ""]
     z_front: Float[Array, ""]
     patch_sigma: Float[Array, ""]
+    patch_slope_sigma: Float[Array, ""] = 0.1 * DEG
 
 
 def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.0,
                   sigma_suspension: float = 0.5 * DEG, sigma_alpha: float = 0.02 * DEG,
                   sigma_rate: float = 0.2 * DEG, sigma_bias: float = 0.5 * DEG,
                   sigma_d: float = 0.05, sigma_h: float = 0.02, sigma_slope: float = 0.5 * DEG,
-                  patch_sigma: float = 0.002) -> Prior:
-    """A vehicle at rest on level ground: zero pitch, nominal hit distances, flat ground.
+                  patch_sigma: float = 0.002, patch_slope_sigma: float = 0.1 * DEG) -> Prior:
+    """A vehicle at rest: zero pitch, nominal hit distances, level ground, with the sigmas
+    given (defaults: a known level start; on rough ground use
+    :func:`jaxsam.vertical.roughness_prior_sigmas`, which widens them to cover the terrain).
 
-    ``theta_r = alpha + theta_s`` with independent ``alpha`` (wheel line, small: the start is
-    level) and ``theta_s``, so ``theta_r`` and ``theta_s`` are correlated.
+    ``theta_r = alpha + theta_s`` with independent ``alpha`` (wheel line) and ``theta_s``,
+    so ``theta_r`` and ``theta_s`` are correlated.
     """
     n = M.state_size(vehicle.n_lasers)
     mean = np.zeros(n)
@@ -140,44 +150,46 @@ def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.
     cov[M.I_BIAS, M.I_BIAS] = sigma_bias ** 2
     for i, d in enumerate(vehicle.nominal_hit_distance()):
         mean[M.i_d(i)] = d
-        cov[M.i_d(i), M.i_d(i)] = sigma_d ** 2
-        cov[M.i_h(i), M.i_h(i)] = sigma_h ** 2
+        cov[M.i_d(i), M.i_d(i)] = sigma_d ** 2 + (sigma_alpha * d) ** 2
+        cov[M.i_h(i), M.i_h(i)] = sigma_h ** 2 + (sigma_alpha * d) ** 2
         cov[M.i_s(i), M.i_s(i)] = sigma_slope ** 2
-    return Prior(jnp.asarray(mean), jnp.asarray(cov), jnp.asarray(float(x_front)),
-                 jnp.asarray(float(z_front)), jnp.asarray(float(patch_sigma)))
+    f = lambda v: jnp.asarray(float(v))  # noqa: E731
+    return Prior(jnp.asarray(mean), jnp.asarray(cov), f(x_front), f(z_front), f(patch_sigma),
+                 f(patch_slope_sigma))
 
 
 class FilterConfig(eqx.Module):
-    """Static settings of the filter (grid layout, gates, irregularity inflation).
+    """Static settings of the filter (grid layout, gates, robust handling).
 
     Attributes:
         grid_origin: along-track position of cell 0's lower edge (m).
         grid_resolution: cell length (m).
         n_cells: number of cells (static: one compile serves runs of one size).
         gate_prob: chi-square gate probability per measurement group.
+        gate_softness: width ``tau`` of the smooth gate, relative to the gate: the element /
+            robot inflation weight is ``sigmoid((NIS/gate - 1) / (2 tau))`` and the robust
+            noise inflation ``1 + tau softplus((NIS/gate - 1) / tau)``.
         irregularity_height / irregularity_slope / irregularity_distance: std (m, -, m)
             added to the predicted element height / slope / hit distance when its gate
             fires (paper Fig. 12: a step, a crest or an object moved the hit).
         irregularity_angle: std (rad) added to the predicted body pitch and suspension
             angle (and that over 0.2 s to their rates) when the IMU, gyro or rear-wheel gate
-            fires (a bump under the wheels), so that these sensors are not locked out.
+            fires (a bump under the wheels).
+        min_incidence: smallest beam-to-ground angle (rad) at which a range is used.
+        jump_distance: a range whose hit point lies more than this (m, along x) from the
+            predicted one is a jump to other ground: its element is reacquired.
+        reacquire_after: a laser rejected (beyond its gate) this many steps in a row is
+            reacquired too.
+        reinit_after: seconds of the IMU beyond its gate before the filter declares its
+            track lost and re-initialises the robot states.
         slope_fallback: slope std used under a wheel whose cell the lasers never filled.
         keep_covariance: also return the full ``(T, n, n)`` covariances.
         grid_correlation: length (m) over which the errors of consecutive grid cells are
-            correlated (they come from one smoothly filtered ground element): the variance
-            of every grid reading is multiplied by ``grid_correlation / grid_resolution``
-            (at least 1), so the run of readings is not counted as independent. A cell is
-            read at most once in a row by each group (a wheel at rest re-reads nothing).
-        schmidt_bias: estimate the IMU bias only while the vehicle stands still; while it
-            moves, keep the bias as a Schmidt "consider" parameter (zero gain, covariances
-            kept exact by the Joseph update). Moving, a bias is indistinguishable from a
-            ground slope change, and updating it there lets slope-model errors at kinks
-            pull it away (and the ground heights drift with it).
-        reacquire_after: a laser whose valid range has been rejected this many steps in a
-            row, or whose predicted beam no longer meets its element's ground line, has its
-            element re-initialised from the range (like a new landmark in EKF SLAM: mean
-            from the measurement and the predicted pitch, covariance through the Jacobian,
-            slope reset with ``irregularity_slope``); that range is then not used again.
+            correlated: the variance of every grid reading is multiplied by
+            ``grid_correlation / grid_resolution`` (at least 1). A cell is read at most once
+            in a row by each group.
+        schmidt_bias: estimate the IMU bias only at rest; while moving keep it as a Schmidt
+            "consider" parameter (zero gain, covariances exact by the Joseph update).
         disabled: measurement groups to ignore (names from ``group_labels``, or
             ``"grid"`` for all grid rows), for ablations.
     """
@@ -186,16 +198,20 @@ class FilterConfig(eqx.Module):
     grid_resolution: float = eqx.field(default=0.05, static=True)
     n_cells: int = eqx.field(default=900, static=True)
     gate_prob: float = eqx.field(default=0.999, static=True)
+    gate_softness: float = eqx.field(default=0.05, static=True)
     irregularity_height: float = eqx.field(default=0.05, static=True)
     irregularity_slope: float = eqx.field(default=0.3, static=True)
     irregularity_distance: float = eqx.field(default=0.05, static=True)
     irregularity_angle: float = eqx.field(default=0.5 * DEG, static=True)
+    min_incidence: float = eqx.field(default=M.MIN_INCIDENCE, static=True)
+    jump_distance: float = eqx.field(default=0.1, static=True)
+    reacquire_after: int = eqx.field(default=4, static=True)
+    reinit_after: float = eqx.field(default=1.0, static=True)
     slope_fallback: float = eqx.field(default=0.05, static=True)
     keep_covariance: bool = eqx.field(default=False, static=True)
     disabled: tuple = eqx.field(default=(), static=True)
     grid_correlation: float = eqx.field(default=0.3, static=True)
     schmidt_bias: bool = eqx.field(default=True, static=True)
-    reacquire_after: int = eqx.field(default=4, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -203,6 +219,8 @@ class FilterConfig(eqx.Module):
                              f"{self.grid_resolution}, {self.n_cells}")
         if not 0.5 < self.gate_prob < 1.0:
             raise ValueError(f"FilterConfig.gate_prob must be in (0.5, 1), got {self.gate_prob}")
+        if not self.gate_softness > 0:
+            raise ValueError(f"FilterConfig.gate_softness must be > 0, got {self.gate_softness}")
 
     @property
     def gates(self) -> tuple[float, float]:
@@ -222,57 +240,36 @@ def config_for(inputs: FilterInputs, vehicle: Vehicle, prior: Prior | None = Non
     return FilterConfig(grid_origin=origin, grid_resolution=res, n_cells=n, **kwargs)
 
 
-class Grid(NamedTuple):
-    """The ground grid carried through the scan, one entry per along-track cell.
-
-    Attributes (all ``(n_cells,)``):
-        z: absolute ground height at ``x`` (m).
-        s: slope there.
-        var_h: variance of the height relative to the front wheel at write time (m^2).
-        var_s: variance of the slope.
-        acc: ``(C, 3)`` the dead-reckoning accumulators of the front-wheel height at write
-            time: error variance, and the offset ``A`` and coefficient ``B`` of its bias
-            dependence (``z_f error = A - B * bias + noise``).
-        x: along-track position the values refer to (m).
-        beta_h, beta_s: regression of the stored height / slope error on the bias error
-            at write time (m/rad, 1/rad); ``var_h``, ``var_s`` are the residual variances.
-        b_ref: bias estimate at write time (rad).
-        writer: who wrote the cell: laser index, ``n_lasers`` for the start patch, -1 never.
-        step: time step of the write (-1 for the start patch / never).
-    """
-
-    z: Float[Array, "C"]
-    s: Float[Array, "C"]
-    var_h: Float[Array, "C"]
-    var_s: Float[Array, "C"]
-    acc: Float[Array, "C 3"]
-    x: Float[Array, "C"]
-    beta_h: Float[Array, "C"]
-    beta_s: Float[Array, "C"]
-    b_ref: Float[Array, "C"]
-    writer: Int[Array, "C"]
-    step: Int[Array, "C"]
-
-
 class Flags(NamedTuple):
-    """Per-step flags; groups are ``laser_i`` ..., ``imu``, ``gyro``, ``rear_wheel``,
+    """Per-step flags; groups ``G`` are ``laser_i`` ..., ``imu``, ``gyro``, ``rear_wheel``,
     ``grid_i`` ... (``jaxsam.vertical.group_labels``).
 
     Attributes:
         used: ``(T, G)`` the group updated the state.
-        invalid: ``(T, G)`` the input was missing / unusable (NaN range, no ground under
-            the beam, wheel or hit cell never filled): skipped.
-        gated: ``(T, G)`` the group failed its gate on the first pass.
-        skipped: ``(T, G)`` valid but rejected after the redo.
+        invalid: ``(T, G)`` no usable input (NaN range, no ground under the beam, grazing
+            or jumped range, wheel or hit cell never filled).
+        gated: ``(T, G)`` the group was beyond its gate on the first pass.
+        skipped: ``(T, G)`` a valid input that was not used: a laser range rejected as
+            grazing or jumped (the IMU, gyro and grid rows are never skipped).
+        inflated: ``(T, G)`` the group was still beyond its gate after the redo and its
+            noise was inflated to the gate (robust kernel).
         irregular: ``(T, n_lasers)`` surface irregularity: a laser/grid gate fired and the
-            ground covariance of that element was inflated.
+            element was inflated, or the element was reacquired.
+        grazing: ``(T, n_lasers)`` the predicted beam meets its element below
+            ``min_incidence`` (or not at all): the range is rejected, the element reacquired.
+        jump: ``(T, n_lasers)`` the hit point jumped: rejected and reacquired.
+        reinit: ``(T,)`` the filter declared its track lost and re-initialised.
     """
 
     used: Bool[Array, "T G"]
     invalid: Bool[Array, "T G"]
     gated: Bool[Array, "T G"]
     skipped: Bool[Array, "T G"]
+    inflated: Bool[Array, "T G"]
     irregular: Bool[Array, "T n"]
+    grazing: Bool[Array, "T n"]
+    jump: Bool[Array, "T n"]
+    reinit: Bool[Array, "T"]
 
 
 class FilterOutput(NamedTuple):
@@ -289,9 +286,9 @@ class FilterOutput(NamedTuple):
         nll_steps: ``(T,)`` its per-step terms.
         nll_sensors: ``()`` the same restricted to the sensor rows (laser range and eq. 22
             pseudo, IMU, gyro): the marginal of each step's innovation density over those
-            rows. The rear-wheel and grid rows re-read the filter's own map, built from
-            earlier ranges, so they are not new data; this is the likelihood to tune by.
-        nis: ``(T, G)`` NIS per group on the final pass (0 where unused).
+            rows (the rear-wheel and grid rows re-read the filter's own map).
+        nis: ``(T, G)`` NIS per group on the final pass, after the robust inflation
+            (0 where unused).
         nees: ``(T,)`` NEES against ``truth`` if given, else ``None``.
         flags: :class:`Flags`.
         grid: the final :class:`Grid` (the estimated ground profile).
@@ -312,347 +309,406 @@ class FilterOutput(NamedTuple):
     grid: Grid
 
 
-# --------------------------------------------------------------------------- grid helpers
-# Inside the scan the grid is one packed (n_cells, len(_F)) array: one gather per read and
-# one scatter per write (much cheaper under vmap than a dozen separate arrays).
+class FilterState(NamedTuple):
+    """The scan's carry.
 
-_F = ("z", "s", "var_h", "var_s", "acc0", "acc1", "acc2", "x", "beta_h", "beta_s", "b_ref",
-      "writer", "step")
-_FI = {name: j for j, name in enumerate(_F)}
+    Attributes:
+        mean: ``(n,)`` state mean; cov: ``(n, n)`` its covariance.
+        x_front: front-wheel along-track position (m, odometry).
+        z_front: its dead-reckoned absolute height (m).
+        acc: ``(3,)`` the ``z_front`` dead-reckoning accumulators (see :class:`Grid`).
+        grid: ``(n_cells, F)`` the packed ground grid (:mod:`._grid`).
+        last: ``(1 + n_lasers,)`` grid cell last read by the rear wheel and each grid row.
+        misses: ``(n_lasers,)`` steps in a row each laser was beyond its gate.
+        imu_run: steps in a row the IMU was beyond its gate (lost-track detector).
+    """
 
-
-def _pack(grid: Grid) -> Array:
-    cols = [grid.z, grid.s, grid.var_h, grid.var_s, grid.acc[:, 0], grid.acc[:, 1],
-            grid.acc[:, 2], grid.x, grid.beta_h, grid.beta_s, grid.b_ref,
-            grid.writer.astype(float), grid.step.astype(float)]
-    return jnp.stack(cols, axis=1)
-
-
-def _unpack(a: Array) -> Grid:
-    c = {name: a[..., j] for j, name in enumerate(_F)}
-    acc = jnp.stack([c["acc0"], c["acc1"], c["acc2"]], axis=-1)
-    return Grid(z=c["z"], s=c["s"], var_h=c["var_h"], var_s=c["var_s"], acc=acc, x=c["x"],
-                beta_h=c["beta_h"], beta_s=c["beta_s"], b_ref=c["b_ref"],
-                writer=jnp.round(c["writer"]).astype(jnp.int32),
-                step=jnp.round(c["step"]).astype(jnp.int32))
-
-
-def _cell(cfg: FilterConfig, x):
-    c = jnp.floor((x - cfg.grid_origin) / cfg.grid_resolution).astype(jnp.int32)
-    inside = (c >= 0) & (c < cfg.n_cells)
-    return jnp.clip(c, 0, cfg.n_cells - 1), inside
+    mean: Float[Array, "n"]
+    cov: Float[Array, "n n"]
+    x_front: Float[Array, ""]
+    z_front: Float[Array, ""]
+    acc: Float[Array, "3"]
+    grid: Float[Array, "C F"]
+    last: Int[Array, "m"]
+    misses: Int[Array, "nl"]
+    imu_run: Int[Array, ""]
 
 
-def _read(cfg: FilterConfig, packed: Array, x):
-    """Grid values at along-track ``x``: height extrapolated with the stored slope."""
-    c, inside = _cell(cfg, x)
-    row = packed[c]
-    v = {name: row[j] for j, name in enumerate(_F)}
-    v["written"] = inside & (v["writer"] >= 0)
-    v["z"] = v["z"] + v["s"] * (x - v["x"])
-    v["cell"] = c
-    return v
+class StepData(NamedTuple):
+    """One step's inputs: index ``k``, odometry ``dx`` (m), ``ranges`` (m), ``imu`` (rad),
+    ``gyro`` (rad/s), ``dt`` (s)."""
+
+    k: Int[Array, ""]
+    dx: Float[Array, ""]
+    ranges: Float[Array, "nl"]
+    imu: Float[Array, ""]
+    gyro: Float[Array, ""]
+    dt: Float[Array, ""]
 
 
-def _write(cfg: FilterConfig, packed: Array, x, ok, **values):
-    """Write ``values`` (names of ``_F``; missing ones are 0) at along-track ``x`` if ``ok``."""
-    c, inside = _cell(cfg, x)
-    ok = ok & inside
-    values = dict(values, x=x)
-    row = jnp.stack([jnp.asarray(values.get(name, 0.0), dtype=float) for name in _F])
-    return packed.at[c].set(jnp.where(ok, row, packed[c]))
+class Observation(NamedTuple):
+    """The stacked measurement of one step (rows: ``jaxsam.vertical.measurement_labels``):
+    value ``y``, prediction ``h``, Jacobian ``H``, noise variances ``R``, validity, and the
+    grid cells the rear-wheel and grid rows read."""
+
+    y: Array
+    h: Array
+    H: Array
+    R: Array
+    valid: Array
+    cells: Array
 
 
-def initial_grid(cfg: FilterConfig, vehicle: Vehicle, prior: Prior) -> Grid:
-    """Empty grid with the known level start patch (rear wheel to front wheel) written."""
-    C = cfg.n_cells
-    xc = cfg.grid_origin + cfg.grid_resolution * (jnp.arange(C) + 0.5)
-    patch = (xc >= prior.x_front - vehicle.wheel_dist - 0.1) & (xc <= prior.x_front + 0.1)
-    return Grid(
-        z=jnp.where(patch, prior.z_front, 0.0),
-        s=jnp.zeros(C),
-        var_h=jnp.where(patch, prior.patch_sigma ** 2, 1.0),
-        var_s=jnp.where(patch, (0.1 * DEG) ** 2, 1.0),
-        acc=jnp.zeros((C, 3)),
-        x=xc,
-        beta_h=jnp.zeros(C),
-        beta_s=jnp.zeros(C),
-        b_ref=jnp.zeros(C),
-        writer=jnp.where(patch, vehicle.n_lasers, -1).astype(jnp.int32),
-        step=jnp.full(C, -1, dtype=jnp.int32),
-    )
+class Gate(NamedTuple):
+    """The gate's outcome: inflated predicted covariance ``P``, inflated noise ``R``
+    (``(q, q)``), group NIS on the first pass and before the robust inflation, the element
+    irregularity weights ``(n_lasers,)`` and the robust inflation factors per group."""
+
+    P: Array
+    R: Array
+    nis1: Array
+    nis2: Array
+    irregular: Array
+    lam: Array
 
 
-# --------------------------------------------------------------------------- the filter
+class _Layout(NamedTuple):
+    """Static row and group layout for ``n_lasers`` (from :mod:`._model`), built once."""
+
+    nl: int
+    n: int
+    nw: int
+    row_group: np.ndarray      # (q,) group of each row
+    first_row: np.ndarray      # (G,) first row of each group
+    pairs: list                # row pairs of the 2-dof groups (the lasers), in group order
+    singles: list              # rows of the 1-dof groups, in group order
+    dof: np.ndarray            # (G,)
+    imu: int                   # group ids
+    gyro: int
+    wheel: int
+    grid: list
+    same_group: np.ndarray     # (q, q) rows in one group
+    sensor_row: np.ndarray     # (q,) laser, IMU, gyro rows
 
 
-def _nis_groups(nu, S, pairs, singles):
+def _layout(nl: int) -> _Layout:
+    groups = M.measurement_groups(nl)
+    G = int(groups.max()) + 1
+    rows = [np.flatnonzero(groups == g) for g in range(G)]
+    pairs = [tuple(r) for r in rows if len(r) == 2]
+    singles = [int(r[0]) for r in rows if len(r) == 1]
+    assert [g for g in range(G) if len(rows[g]) == 2] == list(range(len(pairs)))
+    return _Layout(nl=nl, n=M.state_size(nl), nw=M.process_noise_size(nl), row_group=groups,
+                   first_row=np.asarray([r[0] for r in rows]), pairs=pairs, singles=singles,
+                   dof=np.array([len(r) for r in rows]), imu=nl, gyro=nl + 1, wheel=nl + 2,
+                   grid=[nl + 3 + i for i in range(nl)],
+                   same_group=(groups[:, None] == groups[None, :]).astype(float),
+                   sensor_row=groups < nl + 2)
+
+
+def _nis_groups(nu, S, lay: _Layout):
     """NIS per group, closed form: 2x2 blocks at row pairs, then 1x1 rows."""
     out = []
-    if pairs:
-        i0 = np.asarray([p[0] for p in pairs])
-        i1 = np.asarray([p[1] for p in pairs])
+    if lay.pairs:
+        i0 = np.asarray([p[0] for p in lay.pairs])
+        i1 = np.asarray([p[1] for p in lay.pairs])
         a, bb, c = S[i0, i0], S[i0, i1], S[i1, i1]
         p, q = nu[i0], nu[i1]
         out.append((c * p * p - 2 * bb * p * q + a * q * q) / (a * c - bb * bb))
-    if singles:
-        i = np.asarray(singles)
+    if lay.singles:
+        i = np.asarray(lay.singles)
         out.append(nu[i] ** 2 / S[i, i])
     return jnp.concatenate(out)
 
 
-def _step_fn(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig):
-    nl = vehicle.n_lasers
-    n = M.state_size(nl)
-    nw = M.process_noise_size(nl)
-    groups = M.measurement_groups(nl)
-    G = int(groups.max()) + 1
-    groups_rows = [np.flatnonzero(groups == g) for g in range(G)]
-    pairs = [tuple(r) for r in groups_rows if len(r) == 2]
-    singles = [int(r[0]) for r in groups_rows if len(r) == 1]
-    # _nis_groups returns pairs first, then singles: that is the group order here
-    assert [g for g in range(G) if len(groups_rows[g]) == 2] == list(range(len(pairs)))
-    group_dof = np.array([len(r) for r in groups_rows])
-    g1, g2 = cfg.gates
-    gate = jnp.asarray(np.where(group_dof == 1, g1, g2))
-    row_group = np.asarray(groups)
-    sensor_row = jnp.asarray(row_group < nl + 2)  # laser i, IMU, gyro (measurement_groups)
-    first_row = np.asarray([r[0] for r in groups_rows])
-    b = vehicle.wheel_dist
+# --------------------------------------------------------------------------- the four steps
+
+
+def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehicle,
+            cfg: FilterConfig) -> tuple[FilterState, Array]:
+    """Fetch the slopes under the wheels, propagate ``(mean, cov)`` one step and dead-reckon
+    the front wheel. Returns the predicted state and, per laser, whether its predicted beam
+    meets its element's ground line at ``min_incidence`` or more."""
+    lay = _layout(vehicle.n_lasers)
+    n, nl, b = lay.n, lay.nl, vehicle.wheel_dist
+    x, P, xf, dx, dt, grid = state.mean, state.cov, state.x_front, d.dx, d.dt, state.grid
+    xf2 = xf + dx
     sig_fb2 = cfg.slope_fallback ** 2
-    grid_group = [nl + 3 + i for i in range(nl)]
-    wheel_group = nl + 2
-    glabels = M.group_labels(nl)
-    for name in cfg.disabled:
-        if name not in glabels and name != "grid":
-            raise ValueError(f"FilterConfig.disabled: unknown group {name!r}; known: {glabels}")
-    off = [lab in cfg.disabled or (lab.startswith("grid_") and "grid" in cfg.disabled)
-           for lab in glabels]
-    enabled = jnp.asarray(~np.asarray(off)[groups])
+    alpha = x[M.I_THETA_R] - x[M.I_THETA_S]
+    cos_a = jnp.cos(alpha)
+
+    def slope_under(xq):
+        v = _grid.read(cfg, grid, xq)
+        w = v["written"]
+        s, vs, bs = (jnp.where(w, v[k], f) for k, f in (("s", 0.0), ("var_s", sig_fb2),
+                                                        ("beta_s", 0.0)))
+        return s - bs * v["b_ref"], vs, bs, s, v["b_ref"]   # bias-considered slope
+
+    sc_f, vs_f, bs_f, s_f, bref_f = slope_under(xf + 0.5 * dx)
+    sc_r, vs_r, bs_r, _, _ = slope_under(xf - b * cos_a + 0.5 * dx)
+    # front-wheel height change: the secant of the grid heights under the front wheel; each
+    # cell's error is beta_h (b_ref - bias) + residual, a known bias dependence
+    f1, f2 = _grid.read(cfg, grid, xf), _grid.read(cfg, grid, xf2)
+    both = f1["written"] & f2["written"]
+    crossed = (f1["cell"] != f2["cell"]).astype(float)
+    dz_meas = jnp.where(both, f2["z"] - f1["z"], dx * s_f)
+    a_inc = jnp.where(both, f2["beta_h"] * f2["b_ref"] - f1["beta_h"] * f1["b_ref"],
+                      dx * bs_f * bref_f)
+    b_inc = jnp.where(both, f2["beta_h"] - f1["beta_h"], dx * bs_f)
+    dz_var = dx * dx * vs_f + jnp.where(both, crossed * params.height ** 2
+                                        * cfg.grid_resolution, 0.0)
+    scale = dx / (b * cos_a * dt)
+    u = StepInput(dt=dt, dx=dx, dz_front=dz_meas - a_inc, alpha_rate=scale * (sc_r - sc_f),
+                  dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f))
+    alpha_var = scale * scale * (vs_r + vs_f)
+
+    def f(xw):
+        return M.predict_state(vehicle, xw[:n], u, xw[n:], cfg.min_incidence)
+
+    xw = jnp.concatenate([x, jnp.zeros(lay.nw)])
+    x_pred, beam_ok = f(xw)
+    J = jax.jacfwd(lambda v: f(v)[0])(xw)
+    moved = jnp.stack([x_pred[M.i_d(i)] + dx - x[M.i_d(i)] for i in range(nl)])
+    Gs = J[:, n:] * M.process_noise_std(params, u, moved, dz_var, alpha_var)[None, :]
+    P_pred = J[:, :n] @ P @ J[:, :n].T + Gs @ Gs.T
+    new = state._replace(mean=x_pred, cov=0.5 * (P_pred + P_pred.T), x_front=xf2,
+                         z_front=state.z_front + dz_meas,
+                         acc=state.acc + jnp.stack([dz_var, a_inc, b_inc]))
+    return new, beam_ok
+
+
+def _hit_of(vehicle, x, r, i):
+    """Hit point ``[d, h]`` (m, relative to the front wheel) of range ``r`` from laser ``i``."""
+    p = M.laser_origin(vehicle, x[M.I_THETA_R], x[M.I_THETA_S], i)
+    beta = x[M.I_THETA_R] + jnp.asarray(vehicle.laser_tilt)[i]
+    return jnp.stack([p[0] + r * jnp.cos(beta), p[2] - r * jnp.sin(beta)])
+
+
+def reacquire(state: FilterState, ranges: Array, beam_ok: Array, params: NoiseParams,
+              vehicle: Vehicle, cfg: FilterConfig) -> tuple[FilterState, Array, Array]:
+    """Re-initialise the ground elements of lasers that are grazing (``~beam_ok``), jumped, or
+    lost (see the module docstring). Returns ``(state, reinit, jump)`` (``(n_lasers,)``)."""
+    x, P = state.mean, state.cov
+    eye = jnp.eye(x.shape[0])
+    rng_ok = jnp.isfinite(ranges) & (ranges > 0)
+    jumps, reinits = [], []
+    for i in range(vehicle.n_lasers):
+        ri = jnp.where(rng_ok[i], ranges[i], 1.0)
+        g0 = _hit_of(vehicle, x, ri, i)
+        jump = rng_ok[i] & beam_ok[i] & (jnp.abs(g0[0] - x[M.i_d(i)]) > cfg.jump_distance)
+        reinit = rng_ok[i] & (~beam_ok[i] | jump | (state.misses[i] >= cfg.reacquire_after))
+        Jx = jax.jacfwd(_hit_of, argnums=1)(vehicle, x, ri, i)
+        Jr = jax.jacfwd(_hit_of, argnums=2)(vehicle, x, ri, i)
+        Tm = eye.at[M.i_d(i)].set(Jx[0]).at[M.i_h(i)].set(Jx[1]).at[M.i_s(i)].set(0.0)
+        x_r = x.at[M.i_d(i)].set(g0[0]).at[M.i_h(i)].set(g0[1]).at[M.i_s(i)].set(0.0)
+        Rr = params.range ** 2 * jnp.outer(Jr, Jr) + jnp.diag(jnp.stack([params.pseudo ** 2, 0.0]))
+        dh = np.array([M.i_d(i), M.i_h(i)])
+        P_r = (Tm @ P @ Tm.T).at[dh[:, None], dh[None, :]].add(Rr)
+        P_r = P_r.at[M.i_s(i), M.i_s(i)].set(cfg.irregularity_slope ** 2)
+        x = jnp.where(reinit, x_r, x)
+        P = jnp.where(reinit, P_r, P)
+        jumps.append(jump)
+        reinits.append(reinit)
+    return state._replace(mean=x, cov=P), jnp.stack(reinits), jnp.stack(jumps)
+
+
+def observe(state: FilterState, d: StepData, usable: Array, params: NoiseParams,
+            vehicle: Vehicle, cfg: FilterConfig) -> Observation:
+    """The step's measurement rows at the predicted state: both lasers' range and eq. 22
+    pseudo rows (where ``usable``), IMU, gyro, the rear wheel (eq. 23) against the grid,
+    and the grid height at each hit. Grid readings carry the bias regression and the
+    dead-reckoning accumulators as a consider correction (see :mod:`._model`, point 5)."""
+    lay = _layout(vehicle.n_lasers)
+    nl, b, grid, x = lay.nl, vehicle.wheel_dist, state.grid, state.mean
     kappa = max(1.0, cfg.grid_correlation / cfg.grid_resolution)
-    # inflation of an irregular element (its d, h, s)
-    infl_i = np.zeros((nl, n))
+    zf, acc = state.z_front, state.acc
+    y, valid, R, hb = [], [], [], []
     for i in range(nl):
-        infl_i[i, M.i_d(i)] = cfg.irregularity_distance ** 2
-        infl_i[i, M.i_h(i)] = cfg.irregularity_height ** 2
-        infl_i[i, M.i_s(i)] = cfg.irregularity_slope ** 2
-    infl_i = jnp.asarray(infl_i)
-    # a robot-sensor gate (IMU, gyro, rear wheel) inflates the robot angles and rates
-    infl_robot = np.zeros(n)
-    infl_robot[[M.I_THETA_R, M.I_THETA_S]] = cfg.irregularity_angle ** 2
-    infl_robot[[M.I_OMEGA_R, M.I_OMEGA_S]] = (cfg.irregularity_angle / 0.2) ** 2
-    infl_robot = jnp.asarray(infl_robot)
-    robot_groups = [nl, nl + 1, nl + 2]
-    eye = jnp.eye(n)
-
-    def f_joint(xw, u):
-        return M.predict_state(vehicle, xw[:n], u, xw[n:])
-
-    def step(carry, data):
-        x, P, zf, acc, xf, grid, last, misses = carry
-        k, dx, rng, imu, gyro, dt, truth = data
-        xf2 = xf + dx
-
-        # ---- fetch: slopes under the wheels (inputs of the prediction)
-        alpha = x[M.I_THETA_R] - x[M.I_THETA_S]
-        cos_a = jnp.cos(alpha)
-        xr = xf - b * cos_a
-        front = _read(cfg, grid, xf + 0.5 * dx)
-        rear = _read(cfg, grid, xr + 0.5 * dx)
-        s_f = jnp.where(front["written"], front["s"], 0.0)
-        vs_f = jnp.where(front["written"], front["var_s"], sig_fb2)
-        bs_f = jnp.where(front["written"], front["beta_s"], 0.0)
-        s_r = jnp.where(rear["written"], rear["s"], 0.0)
-        vs_r = jnp.where(rear["written"], rear["var_s"], sig_fb2)
-        bs_r = jnp.where(rear["written"], rear["beta_s"], 0.0)
-        # grid slope = true slope + beta_s (b_ref - bias) + residual: consider the bias
-        sc_f = s_f - bs_f * front["b_ref"]
-        sc_r = s_r - bs_r * rear["b_ref"]
-        # front-wheel height change: the secant of the grid heights under the front wheel
-        # (telescopes to "the wheel stands on the mapped ground"); each cell's error is
-        # beta_h (b_ref - bias) + residual, so the change carries a known bias dependence.
-        f1 = _read(cfg, grid, xf)
-        f2 = _read(cfg, grid, xf2)
-        both = f1["written"] & f2["written"]
-        dz_grid = f2["z"] - f1["z"]
-        a_inc = f2["beta_h"] * f2["b_ref"] - f1["beta_h"] * f1["b_ref"]
-        b_inc = f2["beta_h"] - f1["beta_h"]
-        crossed = (f1["cell"] != f2["cell"]).astype(float)
-        dz_meas = jnp.where(both, dz_grid, dx * s_f)
-        a_inc = jnp.where(both, a_inc, dx * bs_f * front["b_ref"])
-        b_inc = jnp.where(both, b_inc, dx * bs_f)
-        dz_var = dx * dx * vs_f + jnp.where(both, crossed * params.height ** 2
-                                            * cfg.grid_resolution, 0.0)
-        scale = dx / (b * cos_a * dt)
-        u = StepInput(dt=dt, dx=dx, dz_front=dz_meas - a_inc, alpha_rate=scale * (sc_r - sc_f),
-                      dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f))
-        alpha_var = scale * scale * (vs_r + vs_f)
-
-        # ---- predict (one forward-mode pass for d f / d [x, w])
-        xw = jnp.concatenate([x, jnp.zeros(nw)])
-        x_pred, beam_ok = f_joint(xw, u)
-        J = jax.jacfwd(lambda v: f_joint(v, u)[0])(xw)
-        F, Gw = J[:, :n], J[:, n:]
-        moved = jnp.stack([x_pred[M.i_d(i)] + dx - x[M.i_d(i)] for i in range(nl)])
-        wstd = M.process_noise_std(params, u, moved, dz_var, alpha_var)
-        Gs = Gw * wstd[None, :]
-        P_pred = F @ P @ F.T + Gs @ Gs.T
-        zf2 = zf + dz_meas
-        acc2 = acc + jnp.stack([dz_var, a_inc, b_inc])
-
-        # ---- re-acquire lost elements from their range (flagged as irregular)
-        rng_ok = jnp.isfinite(rng) & (rng > 0)
-        reinit = rng_ok & (~beam_ok | (misses >= cfg.reacquire_after))
-        for i in range(nl):
-            ri = jnp.where(rng_ok[i], rng[i], 1.0)
-
-            def hit_of(xx, rr, i=i):
-                p = M.laser_origin(vehicle, xx[M.I_THETA_R], xx[M.I_THETA_S], i)
-                beta = xx[M.I_THETA_R] + jnp.asarray(vehicle.laser_tilt)[i]
-                return jnp.stack([p[0] + rr * jnp.cos(beta), p[2] - rr * jnp.sin(beta)])
-
-            g0 = hit_of(x_pred, ri)
-            Jx = jax.jacfwd(hit_of)(x_pred, ri)
-            Jr = jax.jacfwd(hit_of, argnums=1)(x_pred, ri)
-            Tm = eye.at[M.i_d(i)].set(Jx[0]).at[M.i_h(i)].set(Jx[1]).at[M.i_s(i)].set(0.0)
-            xr_ = x_pred.at[M.i_d(i)].set(g0[0]).at[M.i_h(i)].set(g0[1]).at[M.i_s(i)].set(0.0)
-            Pr_ = Tm @ P_pred @ Tm.T
-            Pr_ = Pr_.at[M.i_d(i), M.i_d(i)].add(Jr[0] ** 2 * params.range ** 2)
-            Pr_ = Pr_.at[M.i_h(i), M.i_h(i)].add(Jr[1] ** 2 * params.range ** 2)
-            Pr_ = Pr_.at[M.i_d(i), M.i_h(i)].add(Jr[0] * Jr[1] * params.range ** 2)
-            Pr_ = Pr_.at[M.i_h(i), M.i_d(i)].add(Jr[0] * Jr[1] * params.range ** 2)
-            Pr_ = Pr_.at[M.i_d(i), M.i_d(i)].add(params.pseudo ** 2)  # the beam footprint
-            Pr_ = Pr_.at[M.i_s(i), M.i_s(i)].set(cfg.irregularity_slope ** 2)
-            x_pred = jnp.where(reinit[i], xr_, x_pred)
-            P_pred = jnp.where(reinit[i], Pr_, P_pred)
-        beam_ok = beam_ok & ~reinit
-
-        # ---- measurements: values, validity, noise
-        xr2 = xf2 - b * jnp.cos(x_pred[M.I_THETA_R] - x_pred[M.I_THETA_S])
-        rear2 = _read(cfg, grid, xr2)
-        y, valid, R, hb = [], [], [], []
-        for i in range(nl):
-            r = rng[i]
-            ok = jnp.isfinite(r) & (r > 0) & beam_ok[i]
-            y += [jnp.where(ok, r, 0.0), 0.0 * r]
-            valid += [ok, ok]
-            R += [params.range ** 2, params.pseudo ** 2]
-            hb += [0.0, 0.0]
-        imu_ok, gyro_ok = jnp.isfinite(imu), jnp.isfinite(gyro)
-        y += [jnp.where(imu_ok, imu, 0.0), jnp.where(gyro_ok, gyro, 0.0)]
-        valid += [imu_ok, gyro_ok]
-        R += [jnp.where(dx != 0.0, params.imu, params.imu_rest) ** 2, params.gyro ** 2]
+        y += [jnp.where(usable[i], d.ranges[i], 0.0), 0.0]
+        valid += [usable[i], usable[i]]
+        R += [params.range ** 2, params.pseudo ** 2]
         hb += [0.0, 0.0]
+    imu_ok, gyro_ok = jnp.isfinite(d.imu), jnp.isfinite(d.gyro)
+    y += [jnp.where(imu_ok, d.imu, 0.0), jnp.where(gyro_ok, d.gyro, 0.0)]
+    valid += [imu_ok, gyro_ok]
+    R += [jnp.where(d.dx != 0.0, params.imu, params.imu_rest) ** 2, params.gyro ** 2]
+    hb += [0.0, 0.0]
+
+    def grid_row(v, last, own):
         # grid value - z_f = relative truth + (A1 - A2) - (B1 - B2) bias + beta (b_ref - bias)
-        y.append(rear2["z"] - zf2 - (rear2["acc1"] - acc2[1]) - rear2["beta_h"] * rear2["b_ref"])
-        hb.append(acc2[2] - rear2["acc2"] - rear2["beta_h"])
-        valid.append(rear2["written"] & (rear2["cell"] != last[0]))
-        R.append(kappa * (rear2["var_h"] + jnp.maximum(acc2[0] - rear2["acc0"], 0.0)
-                          + params.grid ** 2) + params.wheel ** 2)
-        cells = [rear2["cell"]]
-        for i in range(nl):
-            hit = _read(cfg, grid, xf2 + x_pred[M.i_d(i)])
-            y.append(hit["z"] - zf2 - (hit["acc1"] - acc2[1]) - hit["beta_h"] * hit["b_ref"])
-            hb.append(acc2[2] - hit["acc2"] - hit["beta_h"])
-            valid.append(hit["written"] & (hit["writer"] != i) & (hit["cell"] != last[1 + i]))
-            R.append(kappa * (hit["var_h"] + jnp.maximum(acc2[0] - hit["acc0"], 0.0)
-                              + params.grid ** 2))
-            cells.append(hit["cell"])
-        y = jnp.stack(y)
-        valid = jnp.stack(valid) & enabled
-        R = jnp.stack(R)
-        hb = jnp.stack([jnp.asarray(v, dtype=float) for v in hb])
-        h_pred = M.measure(vehicle, x_pred) + hb * x_pred[M.I_BIAS]
-        H = jax.jacfwd(lambda xx: M.measure(vehicle, xx))(x_pred)
-        H = H.at[:, M.I_BIAS].add(hb)
+        y.append(v["z"] - zf - (v["acc1"] - acc[1]) - v["beta_h"] * v["b_ref"])
+        hb.append(acc[2] - v["acc2"] - v["beta_h"])
+        valid.append(v["written"] & (v["cell"] != last) & own)
+        R.append(kappa * (v["var_h"] + jnp.maximum(acc[0] - v["acc0"], 0.0) + params.grid ** 2))
+        return v["cell"]
 
-        # ---- pass 1: gates (rows of invalid inputs are cut out of S)
-        nu_all = y - h_pred
-        Hv = jnp.where(valid[:, None], H, 0.0)
-        nu1 = jnp.where(valid, nu_all, 0.0)
-        Rv = jnp.where(valid, R, 1.0)
-        HP = Hv @ P_pred
-        S1 = HP @ Hv.T + jnp.diag(Rv)
-        nis1 = _nis_groups(nu1, S1, pairs, singles)
-        gvalid = valid[first_row]
-        gated = gvalid & (nis1 > gate)
-        irregular = jnp.stack([gated[i] | gated[grid_group[i]] for i in range(nl)])
+    rear = _grid.read(cfg, grid, state.x_front - b * jnp.cos(x[M.I_THETA_R] - x[M.I_THETA_S]))
+    cells = [grid_row(rear, state.last[0], True)]
+    R[-1] = R[-1] + params.wheel ** 2
+    for i in range(nl):
+        hit = _grid.read(cfg, grid, state.x_front + x[M.i_d(i)])
+        cells.append(grid_row(hit, state.last[1 + i], hit["writer"] != i))
+    hb = jnp.stack([jnp.asarray(v, dtype=float) for v in hb])
+    H = jax.jacfwd(lambda xx: M.measure(vehicle, xx))(x).at[:, M.I_BIAS].add(hb)
+    off = [lab in cfg.disabled or (lab.startswith("grid_") and "grid" in cfg.disabled)
+           for lab in M.group_labels(nl)]
+    enabled = jnp.asarray(~np.asarray(off)[lay.row_group])
+    return Observation(y=jnp.stack(y), h=M.measure(vehicle, x) + hb * x[M.I_BIAS], H=H,
+                       R=jnp.stack(R), valid=jnp.stack(valid) & enabled, cells=jnp.stack(cells))
 
-        # ---- pass 2: inflate the irregular elements, redo, skip what still fails
-        bump = gated[robot_groups[0]] | gated[robot_groups[1]] | gated[robot_groups[2]]
-        infl = jnp.sum(jnp.where(irregular[:, None], infl_i, 0.0), axis=0)
-        infl = infl + jnp.where(bump, infl_robot, 0.0)
-        P_pred2 = P_pred + jnp.diag(infl)
-        HI = Hv * infl[None, :]
-        S2 = S1 + HI @ Hv.T
-        nis2 = _nis_groups(nu1, S2, pairs, singles)
-        used = gvalid & (nis2 <= gate)
-        mask = used[row_group]
-        mm = mask[:, None] & mask[None, :]
-        S = jnp.where(mm, S2, 0.0) + jnp.diag(jnp.where(mask, 0.0, 1.0))
-        nu = jnp.where(mask, nu_all, 0.0)
-        Hm = jnp.where(mask[:, None], H, 0.0)
 
-        # ---- update (Joseph form)
-        HPm = jnp.where(mask[:, None], HP + HI, 0.0)   # = Hm @ P_pred2
-        cho = jax.scipy.linalg.cho_factor(S, lower=True)
-        K = jax.scipy.linalg.cho_solve(cho, HPm).T
-        if cfg.schmidt_bias:
-            # while moving the bias is a "consider" parameter (Schmidt-Kalman): no gain
-            K = K.at[M.I_BIAS].multiply(jnp.where(dx != 0.0, 0.0, 1.0))
-        x_new = x_pred + K @ nu
-        IKH = eye - K @ Hm
-        Rm = jnp.where(mask, R, 0.0)
-        Ks = K * jnp.sqrt(Rm)[None, :]
-        P_new = IKH @ P_pred2 @ IKH.T + Ks @ Ks.T
-        P_new = 0.5 * (P_new + P_new.T) + 1e-12 * eye  # keeps P numerically positive definite
-        logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(cho[0])))
-        maha = nu @ jax.scipy.linalg.cho_solve(cho, nu)
-        nll_k = 0.5 * (maha + logdet + jnp.sum(mask) * jnp.log(2.0 * jnp.pi))
-        # the sensor rows' marginal (see FilterOutput.nll_sensors)
-        mask_s = mask & sensor_row
-        ms = mask_s[:, None] & mask_s[None, :]
-        cho_s = jax.scipy.linalg.cho_factor(jnp.where(ms, S2, 0.0)
-                                            + jnp.diag(jnp.where(mask_s, 0.0, 1.0)), lower=True)
-        nu_s = jnp.where(mask_s, nu_all, 0.0)
-        nll_s = 0.5 * (nu_s @ jax.scipy.linalg.cho_solve(cho_s, nu_s)
-                       + 2.0 * jnp.sum(jnp.log(jnp.diag(cho_s[0])))
-                       + jnp.sum(mask_s) * jnp.log(2.0 * jnp.pi))
+def gate(P: Array, obs: Observation, vehicle: Vehicle, cfg: FilterConfig) -> Gate:
+    """Smooth two-pass gate (module docstring): inflate irregular elements and bumped robot
+    angles, then inflate the noise of every group still beyond its gate to the gate."""
+    lay = _layout(vehicle.n_lasers)
+    nl, n = lay.nl, lay.n
+    tau = cfg.gate_softness
+    g1, g2 = cfg.gates
+    k = jnp.asarray(np.where(lay.dof == 1, g1, g2))
+    v = obs.valid
+    Hv = jnp.where(v[:, None], obs.H, 0.0)
+    nu = jnp.where(v, obs.y - obs.h, 0.0)
+    Rv = jnp.where(v, obs.R, 1.0)
+    gvalid = v[lay.first_row]
+    nis1 = _nis_groups(nu, Hv @ P @ Hv.T + jnp.diag(Rv), lay)
+    rho = jnp.where(gvalid, jax.nn.sigmoid((nis1 / k - 1.0) / (2.0 * tau)), 0.0)
+    irr = 1.0 - (1.0 - rho[:nl]) * (1.0 - rho[jnp.asarray(lay.grid)])
+    bump = 1.0 - (1.0 - rho[lay.imu]) * (1.0 - rho[lay.gyro]) * (1.0 - rho[lay.wheel])
+    infl = jnp.zeros(n)
+    for i in range(nl):
+        infl = infl + irr[i] * jnp.zeros(n).at[M.i_d(i)].set(cfg.irregularity_distance ** 2) \
+            .at[M.i_h(i)].set(cfg.irregularity_height ** 2).at[M.i_s(i)].set(cfg.irregularity_slope ** 2)
+    a2 = cfg.irregularity_angle ** 2
+    infl = infl + bump * jnp.zeros(n).at[jnp.array([M.I_THETA_R, M.I_THETA_S])].set(a2) \
+        .at[jnp.array([M.I_OMEGA_R, M.I_OMEGA_S])].set(a2 / 0.04)
+    P2 = P + jnp.diag(infl)
+    S2 = Hv @ P2 @ Hv.T + jnp.diag(Rv)
+    nis2 = _nis_groups(nu, S2, lay)
+    lam = 1.0 + tau * jax.nn.softplus((nis2 / k - 1.0) / tau)
+    lam = jnp.where(gvalid, lam, 1.0)
+    # noise inflated so that the group's S block is lam times larger: NIS -> NIS / lam
+    R = jnp.diag(Rv) + lay.same_group * S2 * (lam[lay.row_group] - 1.0)[:, None]
+    R = jnp.where(v[:, None] & v[None, :], R, jnp.diag(Rv) * 1.0)
+    return Gate(P=P2, R=R, nis1=nis1, nis2=nis2, irregular=irr, lam=lam)
 
-        # ---- store the filtered ground states (near laser last, so it wins a shared cell)
-        pbb = P_new[M.I_BIAS, M.I_BIAS]
-        for i in reversed(range(nl)):
-            bh = P_new[M.i_h(i), M.I_BIAS] / pbb
-            bs = P_new[M.i_s(i), M.I_BIAS] / pbb
-            grid = _write(cfg, grid, xf2 + x_new[M.i_d(i)], used[i],
-                          z=zf2 + x_new[M.i_h(i)], s=x_new[M.i_s(i)],
-                          var_h=jnp.maximum(P_new[M.i_h(i), M.i_h(i)] - bh * bh * pbb, 1e-12),
-                          var_s=jnp.maximum(P_new[M.i_s(i), M.i_s(i)] - bs * bs * pbb, 1e-12),
-                          acc0=acc2[0], acc1=acc2[1], acc2=acc2[2], beta_h=bh, beta_s=bs,
-                          b_ref=x_new[M.I_BIAS], writer=float(i), step=k.astype(float))
-        ground_z = jnp.stack([zf2 + x_new[M.i_h(i)] for i in range(nl)])
-        misses = jnp.where(rng_ok & ~used[:nl] & ~reinit, misses + 1, 0)
-        grid_used = jnp.stack([used[wheel_group]] + [used[g] for g in grid_group])
-        last = jnp.where(grid_used, jnp.stack(cells), last)
 
-        gnis = jnp.where(used, nis2, 0.0)
-        if truth is None:
-            nees = None
-        else:
-            e = x_new - truth
-            # eigen-decomposition, so a round-off negative eigenvalue cannot flip the sign
-            wv, U = jnp.linalg.eigh(P_new)
-            wv = jnp.maximum(wv, 1e-14 * jnp.max(wv))
-            nees = jnp.sum((U.T @ e) ** 2 / wv)
-        out = dict(mean=x_new, var=jnp.diag(P_new), x_front=xf2, z_front=zf2, ground_z=ground_z,
-                   nll=nll_k, nll_s=nll_s, nis=gnis, nees=nees,
-                   used=used, invalid=~gvalid, gated=gated, skipped=gvalid & ~used,
-                   irregular=irregular | reinit)
-        if cfg.keep_covariance:
-            out["cov"] = P_new
-        return (x_new, P_new, zf2, acc2, xf2, grid, last, misses), out
+def update(state: FilterState, obs: Observation, g: Gate, d: StepData, vehicle: Vehicle,
+           cfg: FilterConfig) -> tuple[FilterState, Array, Array]:
+    """Joseph-form Kalman update with the gate's ``P`` and ``R`` (the IMU bias a consider
+    state while moving). Returns the state and the step's NLL over all used rows and over
+    the sensor rows."""
+    lay = _layout(vehicle.n_lasers)
+    v = obs.valid
+    Hm = jnp.where(v[:, None], obs.H, 0.0)
+    nu = jnp.where(v, obs.y - obs.h, 0.0)
+    PHt = g.P @ Hm.T
+    S = Hm @ PHt + g.R
+    gain_mask = None
+    if cfg.schmidt_bias:
+        gain_mask = jnp.ones(lay.n).at[M.I_BIAS].set(jnp.where(d.dx != 0.0, 0.0, 1.0))
+    up = condition(state.mean, g.P, PHt, S, nu, H=Hm, R=g.R, gain_mask=gain_mask)
+    log2pi = jnp.log(2.0 * jnp.pi)
+    nll = 0.5 * (up.nis + up.logdet + jnp.sum(v) * log2pi)
+    ms = v & jnp.asarray(lay.sensor_row)
+    Ss = jnp.where(ms[:, None] & ms[None, :], S, 0.0) + jnp.diag(jnp.where(ms, 0.0, 1.0))
+    cs = jax.scipy.linalg.cho_factor(Ss, lower=True)
+    nus = jnp.where(ms, nu, 0.0)
+    nll_s = 0.5 * (nus @ jax.scipy.linalg.cho_solve(cs, nus)
+                   + 2.0 * jnp.sum(jnp.log(jnp.diag(cs[0]))) + jnp.sum(ms) * log2pi)
+    P = up.cov + 1e-12 * jnp.eye(lay.n)  # keeps P numerically positive definite
+    return state._replace(mean=up.mean, cov=P), nll, nll_s
 
-    return step
+
+def reinitialise(state: FilterState, d: StepData, lost: Array, params: NoiseParams,
+                 cfg: FilterConfig) -> FilterState:
+    """Where ``lost``: restart the robot states from the IMU (minus the bias estimate) and the
+    gyro with their sigmas (plus ``irregularity_angle`` for the suspension), decorrelated
+    from the ground, and force every element to be reacquired at the next range."""
+    x, P = state.mean, state.cov
+    imu = jnp.where(jnp.isfinite(d.imu), d.imu, x[M.I_THETA_R] + x[M.I_BIAS])
+    gyro = jnp.where(jnp.isfinite(d.gyro), d.gyro, x[M.I_OMEGA_R])
+    x_r = x.at[M.I_THETA_R].set(imu - x[M.I_BIAS]).at[M.I_OMEGA_R].set(gyro) \
+        .at[M.I_THETA_S].set(0.0).at[M.I_OMEGA_S].set(0.0)
+    robot = jnp.array([M.I_THETA_R, M.I_OMEGA_R, M.I_THETA_S, M.I_OMEGA_S])
+    keep = jnp.ones(x.shape[0]).at[robot].set(0.0)
+    sig = jnp.stack([params.imu, params.gyro, 2 * params.imu, 2 * params.gyro])
+    P_r = P * keep[:, None] * keep[None, :]
+    P_r = P_r.at[robot, robot].set(sig ** 2 + jnp.stack([P[M.I_BIAS, M.I_BIAS], 0.0, 0.0, 0.0]))
+    return state._replace(mean=jnp.where(lost, x_r, x), cov=jnp.where(lost, P_r, P),
+                          misses=jnp.where(lost, cfg.reacquire_after, state.misses),
+                          imu_run=jnp.where(lost, 0, state.imu_run))
+
+
+def _store(state: FilterState, write: Array, k, vehicle: Vehicle, cfg: FilterConfig):
+    """Store the filtered ground elements where ``write`` (near laser last: it wins a cell)."""
+    x, P, grid = state.mean, state.cov, state.grid
+    pbb = P[M.I_BIAS, M.I_BIAS]
+    for i in reversed(range(vehicle.n_lasers)):
+        bh, bs = P[M.i_h(i), M.I_BIAS] / pbb, P[M.i_s(i), M.I_BIAS] / pbb
+        grid = _grid.write(cfg, grid, state.x_front + x[M.i_d(i)], write[i],
+                           z=state.z_front + x[M.i_h(i)], s=x[M.i_s(i)],
+                           var_h=jnp.maximum(P[M.i_h(i), M.i_h(i)] - bh * bh * pbb, 1e-12),
+                           var_s=jnp.maximum(P[M.i_s(i), M.i_s(i)] - bs * bs * pbb, 1e-12),
+                           acc0=state.acc[0], acc1=state.acc[1], acc2=state.acc[2],
+                           beta_h=bh, beta_s=bs, b_ref=x[M.I_BIAS], writer=float(i),
+                           step=k.astype(float))
+    return state._replace(grid=grid)
+
+
+def _nees(x, P, truth):
+    e = x - truth
+    # eigen-decomposition, so a round-off negative eigenvalue cannot flip the sign
+    wv, U = jnp.linalg.eigh(P)
+    wv = jnp.maximum(wv, 1e-14 * jnp.max(wv))
+    return jnp.sum((U.T @ e) ** 2 / wv)
+
+
+def filter_step(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig, state: FilterState,
+                d: StepData, truth=None):
+    """One step of the filter: ``(state, d) -> (state', outputs)`` (the scan body)."""
+    lay = _layout(vehicle.n_lasers)
+    nl = lay.nl
+    g1 = cfg.gates[0]
+    state, beam_ok = predict(state, d, params, vehicle, cfg)
+    state, reinit, jump = reacquire(state, d.ranges, beam_ok, params, vehicle, cfg)
+    rng_ok = jnp.isfinite(d.ranges) & (d.ranges > 0)
+    obs = observe(state, d, rng_ok & beam_ok & ~reinit, params, vehicle, cfg)
+    g = gate(state.cov, obs, vehicle, cfg)
+    state, nll, nll_s = update(state, obs, g, d, vehicle, cfg)
+    gvalid = obs.valid[lay.first_row]
+    k1, k2 = cfg.gates
+    k = jnp.asarray(np.where(lay.dof == 1, k1, k2))
+    beyond = gvalid & (g.nis2 > k)
+    state = _store(state, (gvalid[:nl] | reinit) & rng_ok, d.k, vehicle, cfg)
+    imu_bad = gvalid[lay.imu] & (g.nis2[lay.imu] > g1)
+    run = jnp.where(imu_bad, state.imu_run + 1, jnp.where(gvalid[lay.imu], 0, state.imu_run))
+    lost = run.astype(float) * d.dt > cfg.reinit_after
+    grid_used = jnp.concatenate([gvalid[lay.wheel][None], gvalid[jnp.asarray(lay.grid)]])
+    state = state._replace(
+        misses=jnp.where(gvalid[:nl] & beyond[:nl], state.misses + 1, 0),
+        last=jnp.where(grid_used, obs.cells, state.last), imu_run=run)
+    state = reinitialise(state, d, lost, params, cfg)
+    skipped = jnp.zeros_like(gvalid).at[:nl].set(rng_ok & ~gvalid[:nl])
+    out = dict(mean=state.mean, var=jnp.diag(state.cov), x_front=state.x_front,
+               z_front=state.z_front, ground_z=state.z_front + state.mean[M.i_h(np.arange(nl))],
+               nll=nll, nll_s=nll_s, nis=jnp.where(gvalid, g.nis2 / g.lam, 0.0),
+               nees=None if truth is None else _nees(state.mean, state.cov, truth),
+               used=gvalid, invalid=~gvalid & ~skipped, gated=gvalid & (g.nis1 > k),
+               skipped=skipped, inflated=beyond, irregular=(g.irregular > 0.5) | reinit,
+               grazing=rng_ok & ~beam_ok, jump=jump, reinit=lost)
+    if cfg.keep_covariance:
+        out["cov"] = state.cov
+    return state, out
+
+
+def init_state(prior: Prior, vehicle: Vehicle, cfg: FilterConfig) -> FilterState:
+    """The carry at step -1: the prior and the grid with its start patch."""
+    nl = vehicle.n_lasers
+    return FilterState(mean=prior.mean, cov=prior.cov, x_front=prior.x_front,
+                       z_front=prior.z_front, acc=jnp.zeros(3),
+                       grid=_grid.pack(initial_grid(cfg, vehicle, prior)),
+                       last=jnp.full(1 + nl, -1, dtype=jnp.int32),
+                       misses=jnp.zeros(nl, dtype=jnp.int32), imu_run=jnp.zeros((), jnp.int32))
 
 
 def vertical_filter(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,
@@ -687,24 +743,26 @@ def vertical_filter(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,
                          f"{prior.mean.shape}/{prior.cov.shape}")
     if truth is not None and truth.shape != (T, n):
         raise ValueError(f"truth must have shape (T={T}, {n}), got {truth.shape}")
+    glabels = M.group_labels(nl)
+    for name in config.disabled:
+        if name not in glabels and name != "grid":
+            raise ValueError(f"FilterConfig.disabled: unknown group {name!r}; known: {glabels}")
     params = NoiseParams(*[jnp.asarray(v, dtype=float) for v in params]).check()
+    prior = prior._replace(patch_slope_sigma=jnp.asarray(prior.patch_slope_sigma, dtype=float))
 
-    step = _step_fn(params, vehicle, config)
-    grid0 = _pack(initial_grid(config, vehicle, prior))
-    last0 = jnp.full(1 + nl, -1, dtype=jnp.int32)
-    carry0 = (prior.mean, prior.cov, prior.z_front, jnp.zeros(3), prior.x_front, grid0, last0,
-              jnp.zeros(nl, dtype=jnp.int32))
-    ks = jnp.arange(T, dtype=jnp.int32)
-    dts = jnp.broadcast_to(inputs.dt, (T,))
-    data = (ks, inputs.dx, inputs.ranges, inputs.imu_pitch, inputs.gyro_rate, dts, truth)
-    (_, _, _, _, _, grid, _, _), out = jax.lax.scan(step, carry0, data)
-    grid = _unpack(grid)
-    flags = Flags(out["used"], out["invalid"], out["gated"], out["skipped"], out["irregular"])
+    def body(state, xs):
+        d, tr = xs
+        return filter_step(params, vehicle, config, state, d, tr)
+
+    data = StepData(jnp.arange(T, dtype=jnp.int32), inputs.dx, inputs.ranges, inputs.imu_pitch,
+                    inputs.gyro_rate, jnp.broadcast_to(inputs.dt, (T,)))
+    final, out = jax.lax.scan(body, init_state(prior, vehicle, config), (data, truth))
+    flags = Flags(*(out[f] for f in Flags._fields))
     return FilterOutput(mean=out["mean"], var=out["var"], cov=out.get("cov"),
                         x_front=out["x_front"], z_front=out["z_front"], ground_z=out["ground_z"],
                         nll=jnp.sum(out["nll"]), nll_steps=out["nll"],
                         nll_sensors=jnp.sum(out["nll_s"]), nis=out["nis"],
-                        nees=out["nees"], flags=flags, grid=grid)
+                        nees=out["nees"], flags=flags, grid=_grid.unpack(final.grid))
 
 
 def innovation_nll(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,

@@ -231,17 +231,32 @@ def laser_vector(vehicle: Vehicle, theta_r, theta_s, d, h, i: int) -> Float[Arra
     return rot_pitch(-(tilt + theta_r)) @ (D - laser_origin(vehicle, theta_r, theta_s, i))
 
 
-def beam_ground_intersection(vehicle: Vehicle, theta_r, theta_s, qx, qz, slope, i: int):
+#: smallest angle (rad) between a centre beam and the ground line that the filter accepts
+MIN_INCIDENCE = 6.0 * DEG
+
+
+def incidence(vehicle: Vehicle, theta_r, slope, i: int):
+    """Angle (rad) between laser ``i``'s centre beam and a ground line of ``slope`` (dz/dx)
+    it meets: ``theta_r + theta_l + atan(slope)`` (beam depression plus the ground's rise)."""
+    return theta_r + jnp.asarray(vehicle.laser_tilt)[i] + jnp.arctan(slope)
+
+
+def beam_ground_intersection(vehicle: Vehicle, theta_r, theta_s, qx, qz, slope, i: int,
+                             min_incidence: float = MIN_INCIDENCE):
     """Where laser ``i``'s centre beam meets the ground line through ``(qx, qz)`` of ``slope``.
 
     Coordinates relative to the front-wheel contact (m). Returns ``(d, h, rng, ok)``: hit
-    distance, hit height, range along the beam, and whether the beam meets the line ahead.
+    distance, hit height, range along the beam, and whether the beam meets the line ahead
+    at an incidence of at least ``min_incidence`` (rad). The denominator
+    ``sin(beta) + s cos(beta) = sqrt(1 + s^2) sin(incidence)``: a grazing beam (a few
+    degrees) turns centimetres of ground-model error into metres of hit shift, so it is
+    refused here rather than accepted down to a vanishing denominator.
     """
     p = laser_origin(vehicle, theta_r, theta_s, i)
     beta = theta_r + jnp.asarray(vehicle.laser_tilt)[i]
     denom = jnp.sin(beta) + slope * jnp.cos(beta)
     num = p[2] - qz - slope * (p[0] - qx)
-    ok = (denom > 1e-6) & (num > 0)
+    ok = (denom > np.sin(min_incidence) * jnp.sqrt(1.0 + slope * slope)) & (num > 0)
     rng = num / jnp.where(ok, denom, 1.0)
     d = p[0] + rng * jnp.cos(beta)
     h = p[2] - rng * jnp.sin(beta)
@@ -274,14 +289,16 @@ def process_noise_size(n_lasers: int) -> int:
     return N_NOISE_ROBOT + 3 * n_lasers
 
 
-def predict_state(vehicle: Vehicle, x: Array, u: StepInput, w: Array) -> tuple[Array, Array]:
+def predict_state(vehicle: Vehicle, x: Array, u: StepInput, w: Array,
+                  min_incidence: float = MIN_INCIDENCE) -> tuple[Array, Array]:
     """One prediction step ``x' = f(x, u, w)`` (see the module docstring).
 
     ``w`` (``process_noise_size``) holds unit-free noise *samples* already scaled:
     ``[body accel * dt, alpha_rate error, dz_front error, bias step, (slope step,
-    height step) per laser, footprint shift per laser]``. Returns ``(x', ok)`` with ``ok[i]`` False where laser
-    ``i``'s predicted beam does not meet its ground line (the element is then only carried
-    along with the vehicle).
+    height step) per laser, footprint shift per laser]``. Returns ``(x', ok)`` with ``ok[i]``
+    False where laser ``i``'s predicted beam does not meet its ground line at
+    ``min_incidence`` (rad) or more (the element is then only carried along with the
+    vehicle, and the filter reacquires it).
     """
     n = vehicle.n_lasers
     k, c = vehicle.spring, vehicle.damping
@@ -301,7 +318,8 @@ def predict_state(vehicle: Vehicle, x: Array, u: StepInput, w: Array) -> tuple[A
         qx = d - u.dx
         qz = h - dz + w[N_NOISE_ROBOT + 2 * i + 1]
         s2 = s + w[N_NOISE_ROBOT + 2 * i]
-        d2, h2, _, ok = beam_ground_intersection(vehicle, th_r2, th_s2, qx, qz, s2, i)
+        d2, h2, _, ok = beam_ground_intersection(vehicle, th_r2, th_s2, qx, qz, s2, i,
+                                                 min_incidence)
         d2 = jnp.where(ok, d2, qx)
         h2 = jnp.where(ok, h2, qz)
         # the beam footprint: the hit may lie a little off the centre line, along the ground

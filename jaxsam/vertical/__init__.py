@@ -34,6 +34,7 @@ from ._grid import Grid as Grid
 from ._grid import read as grid_read
 from ._grid import write as grid_write
 from ._lost import lost_track as lost_track
+from ._roughness import roughness_config as roughness_config
 from ._roughness import roughness_noise as roughness_noise
 from ._roughness import roughness_prior_sigmas as roughness_prior_sigmas
 from ._model import (

@@ -37,6 +37,7 @@ the used rows (``S`` with the robust inflation) is returned with the estimates.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -54,9 +55,12 @@ from ._grid import Grid, initial_grid
 from ._model import DEG, NoiseParams, StepInput, Vehicle
 
 
+@functools.lru_cache(maxsize=None)
 def chi2_gate(p: float, dof: int) -> float:
-    """Chi-square quantile (Python float) through :func:`jaxsam.montecarlo.chi2.chi2_quantile`."""
-    return float(chi2_quantile(p, dof))
+    """Chi-square quantile (Python float) through :func:`jaxsam.montecarlo.chi2.chi2_quantile`
+    (evaluated eagerly, also while a caller is being traced)."""
+    with jax.ensure_compile_time_eval():
+        return float(chi2_quantile(p, dof))
 
 
 class FilterInputs(NamedTuple):
@@ -182,6 +186,11 @@ class FilterConfig(eqx.Module):
             reacquired too.
         reinit_after: seconds of the IMU beyond its gate before the filter declares its
             track lost and re-initialises the robot states.
+        line_length: length (m) of ground over which a range's hit is modelled by its
+            element's line: ``NoiseParams.height^2 * line_length / sin^2(incidence)`` is
+            added to the range variance (the ground's departure from the line, seen along
+            the beam). 0 on smooth ground; the terrain's correlation length on rough ground
+            (:func:`jaxsam.vertical.roughness_config`).
         slope_fallback: slope std used under a wheel whose cell the lasers never filled.
         keep_covariance: also return the full ``(T, n, n)`` covariances.
         grid_correlation: length (m) over which the errors of consecutive grid cells are
@@ -204,9 +213,10 @@ class FilterConfig(eqx.Module):
     irregularity_distance: float = eqx.field(default=0.05, static=True)
     irregularity_angle: float = eqx.field(default=0.5 * DEG, static=True)
     min_incidence: float = eqx.field(default=M.MIN_INCIDENCE, static=True)
-    jump_distance: float = eqx.field(default=0.1, static=True)
+    jump_distance: float = eqx.field(default=0.03, static=True)
     reacquire_after: int = eqx.field(default=4, static=True)
     reinit_after: float = eqx.field(default=1.0, static=True)
+    line_length: float = eqx.field(default=0.0, static=True)
     slope_fallback: float = eqx.field(default=0.05, static=True)
     keep_covariance: bool = eqx.field(default=False, static=True)
     disabled: tuple = eqx.field(default=(), static=True)
@@ -526,7 +536,12 @@ def observe(state: FilterState, d: StepData, usable: Array, params: NoiseParams,
     for i in range(nl):
         y += [jnp.where(usable[i], d.ranges[i], 0.0), 0.0]
         valid += [usable[i], usable[i]]
-        R += [params.range ** 2, params.pseudo ** 2]
+        # the ground under the hit departs from the element's line (height random walk over
+        # line_length), seen by the range through the incidence angle
+        sin_inc = jnp.maximum(jnp.sin(M.incidence(vehicle, x[M.I_THETA_R], x[M.i_s(i)], i)),
+                              np.sin(cfg.min_incidence))
+        R += [params.range ** 2 + params.height ** 2 * cfg.line_length / sin_inc ** 2,
+              params.pseudo ** 2]
         hb += [0.0, 0.0]
     imu_ok, gyro_ok = jnp.isfinite(d.imu), jnp.isfinite(d.gyro)
     y += [jnp.where(imu_ok, d.imu, 0.0), jnp.where(gyro_ok, d.gyro, 0.0)]
@@ -539,7 +554,11 @@ def observe(state: FilterState, d: StepData, usable: Array, params: NoiseParams,
         y.append(v["z"] - zf - (v["acc1"] - acc[1]) - v["beta_h"] * v["b_ref"])
         hb.append(acc[2] - v["acc2"] - v["beta_h"])
         valid.append(v["written"] & (v["cell"] != last) & own)
-        R.append(kappa * (v["var_h"] + jnp.maximum(acc[0] - v["acc0"], 0.0) + params.grid ** 2))
+        # plus the extrapolation from the cell's point: slope error and the ground's own
+        # departure from a line (the height random walk of the process model)
+        extra = v["var_s"] * v["dist"] ** 2 + params.height ** 2 * jnp.abs(v["dist"])
+        R.append(kappa * (v["var_h"] + jnp.maximum(acc[0] - v["acc0"], 0.0) + params.grid ** 2)
+                 + extra)
         return v["cell"]
 
     rear = _grid.read(cfg, grid, state.x_front - b * jnp.cos(x[M.I_THETA_R] - x[M.I_THETA_S]))

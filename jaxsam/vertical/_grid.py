@@ -84,12 +84,14 @@ def cell(cfg, x):
 
 def read(cfg, packed: Array, x) -> dict:
     """Grid values at along-track ``x`` (m): a dict of :data:`FIELDS`, the height
-    extrapolated from the cell's point with its slope, plus ``written`` and ``cell``."""
+    extrapolated from the cell's point with its slope, plus ``written``, ``cell`` and
+    ``dist`` (m, the extrapolation distance from the cell's reference point)."""
     c, inside = cell(cfg, x)
     row = packed[c]
     v = {name: row[j] for j, name in enumerate(FIELDS)}
     v["written"] = inside & (v["writer"] >= 0)
-    v["z"] = v["z"] + v["s"] * (x - v["x"])
+    v["dist"] = x - v["x"]
+    v["z"] = v["z"] + v["s"] * v["dist"]
     v["cell"] = c
     return v
 

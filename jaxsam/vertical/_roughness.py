@@ -27,7 +27,7 @@ import numpy as np
 
 from ._model import NoiseParams, Vehicle
 
-__all__ = ["roughness_noise", "roughness_prior_sigmas"]
+__all__ = ["roughness_noise", "roughness_prior_sigmas", "roughness_config"]
 
 
 def roughness_noise(sigma: float, length: float, base: NoiseParams | None = None) -> NoiseParams:
@@ -55,3 +55,9 @@ def roughness_prior_sigmas(vehicle: Vehicle, sigma: float, length: float) -> dic
     return dict(sigma_alpha=float(np.arctan(rel / b)), sigma_slope=float(sigma / length),
                 sigma_h=float(max(0.02, rel)), patch_sigma=float(rel),
                 patch_slope_sigma=float(sigma / length))
+
+
+def roughness_config(sigma: float, length: float) -> dict:
+    """Keyword arguments of :class:`jaxsam.vertical.FilterConfig` for a Gaussian field: the
+    element's line holds over the correlation length (``line_length``)."""
+    return {} if sigma <= 0 else dict(line_length=float(length))

@@ -194,3 +194,140 @@ def test_nll_gradient_wrt_log_sigmas_matches_finite_differences(setup):
         fd = (float(f(up)) - float(f(dn))) / (2 * eps)
         assert float(g[j]) == pytest.approx(fd, rel=1e-4, abs=1e-6), name
     assert abs(float(g.range)) > 1.0  # the range noise really matters to the likelihood
+
+
+# --- issue 15: robust lasers, an IMU never dropped, a smooth gate, a rough-terrain regression
+
+
+def test_grazing_intersection_is_refused_at_low_incidence(setup):
+    """The beam-ground intersection refuses incidences below ``min_incidence`` (was: any
+    denominator above 1e-6); the incidence against the angle between the two directions."""
+    vehicle = setup["vehicle"]
+    i = 1                                     # the 15 deg laser
+    tilt = float(vehicle.laser_tilt[i])
+    for inc_deg in (3.0, 5.5, 6.5, 12.0):
+        slope = np.tan(inc_deg * DEG - tilt)  # ground rising towards the level vehicle
+        beam = np.array([np.cos(tilt), -np.sin(tilt)])
+        line = np.array([1.0, slope]) / np.hypot(1.0, slope)
+        ref = np.arcsin(abs(beam[0] * line[1] - beam[1] * line[0]))  # angle between them
+        assert float(M.incidence(vehicle, 0.0, slope, i)) == pytest.approx(ref, rel=1e-12)
+        *_, ok = M.beam_ground_intersection(vehicle, 0.0, 0.0, 0.0, -0.05, slope, i)
+        assert bool(ok) == (inc_deg > 6.0), inc_deg
+
+
+def test_grazing_laser_is_rejected_and_the_run_does_not_diverge(setup):
+    """With the acceptance angle above laser 1's tilt every moving range of it grazes:
+    rejected (flagged, element reacquired), laser 0 still used, pitch still tracked."""
+    truth, inputs = setup["runs"]["flat"]
+    cfg = V.FilterConfig(grid_origin=setup["cfg"].grid_origin, n_cells=setup["cfg"].n_cells,
+                         min_incidence=16.0 * DEG)
+    out = jax.jit(lambda i: V.vertical_filter(V.NoiseParams(), i, setup["vehicle"],
+                                              setup["prior"], cfg))(inputs)
+    fl = jax.tree.map(np.asarray, out.flags)
+    moving = np.asarray(truth.theta_r) * 0 + (np.asarray(inputs.dx) > 0)
+    late = np.flatnonzero(moving)[20:]
+    assert fl.grazing[late, 1].mean() > 0.9 and not fl.used[late, 0 + 1].any()
+    assert fl.skipped[late, 1].mean() > 0.9            # a valid range, rejected
+    assert fl.used[late, 0].mean() > 0.9               # the 25 deg laser is unaffected
+    err = np.rad2deg(np.asarray(out.mean[:, 0] - truth.theta_r))
+    assert np.all(np.isfinite(err)) and np.max(np.abs(err)) < 1.0
+    assert float(jnp.max(jnp.abs(out.ground_z))) < 0.05
+
+
+def test_imu_outlier_is_inflated_not_dropped(setup):
+    truth, inputs = setup["runs"]["flat"]
+    k = 150                                           # moving
+    assert float(inputs.dx[k]) > 0
+    imu = np.array(inputs.imu_pitch)
+    imu[k] += 20.0 * DEG
+    bad = inputs._replace(imu_pitch=jnp.asarray(imu))
+    xt = SV.truth_states(truth)
+    clean = setup["filt"](V.NoiseParams(), inputs, xt)
+    out = setup["filt"](V.NoiseParams(), bad, xt)
+    g_imu = setup["vehicle"].n_lasers
+    fl = jax.tree.map(np.asarray, out.flags)
+    assert fl.used[k, g_imu] and fl.inflated[k, g_imu] and not fl.skipped[k, g_imu]
+    # inflated to the gate: the final NIS is (just under) the 1-dof chi-square gate
+    k1 = setup["cfg"].gates[0]
+    assert 0.9 * k1 < float(out.nis[k, g_imu]) <= k1
+    # bounded influence: the 20 deg outlier moves the pitch by well under a degree, and
+    # the run is back on the clean one within 2 s
+    dth = np.rad2deg(np.abs(np.asarray(out.mean[:, 0] - clean.mean[:, 0])))
+    assert 0.0 < dth[k] < 0.5 and dth[k + 40:].max() < 0.02
+    assert not fl.reinit.any()
+
+
+def test_lost_track_detector_counts_long_excursions_only():
+    dt = 0.05
+    err = np.zeros((3, 100))
+    err[0, 10:30] = 3.0 * DEG        # 20 steps = 1.0 s beyond 2 deg: not more than 1 s
+    err[1, 10:32] = 3.0 * DEG        # 22 steps: lost, from step 10
+    err[2, 50:80] = 0.5 * DEG        # 30 steps beyond 3 sigma (sigma 0.1 deg): lost
+    sd = np.full((3, 100), 0.1 * DEG)
+    sd[:2] = 10.0 * DEG              # runs 0, 1: only the 2 deg rule can fire
+    lt = V.lost_track(err, sd, dt)
+    np.testing.assert_array_equal(np.asarray(lt.lost), [False, True, True])
+    np.testing.assert_array_equal(np.asarray(lt.first), [-1, 10, 50])
+    np.testing.assert_allclose(np.asarray(lt.longest), [1.0, 1.1, 1.5])
+
+
+def test_smooth_gate_nll_gradient_matches_fd_across_a_former_gate_flip():
+    """A gyro outlier whose NIS crosses the gate as the gyro sigma varies: the old hard gate
+    made the all-rows NLL jump there; the smooth gate's gradient matches central FD."""
+    vehicle = V.Vehicle()
+    drive = SV.DriveConfig(duration=3.0, standstill=0.5, accel_time=0.5)
+    _, inputs = jax.jit(lambda k: SV.simulate_drive(k, T.flat(), vehicle, drive, n_steps_ray=64))(
+        jax.random.PRNGKey(0))
+    gyro = np.array(inputs.gyro_rate)
+    gyro[40] += 3.0 * DEG            # 6 true sigmas
+    inputs = inputs._replace(gyro_rate=jnp.asarray(gyro))
+    prior = V.default_prior(vehicle)
+    cfg = V.config_for(inputs, vehicle, prior)
+    g_gyro = vehicle.n_lasers + 1
+
+    def run(lg):
+        out = V.vertical_filter(V.NoiseParams(gyro=jnp.exp(lg)), inputs, vehicle, prior, cfg)
+        return out.nll, out.flags.inflated[40, g_gyro]
+
+    f = jax.jit(run)
+    vg = jax.jit(jax.value_and_grad(lambda lg: run(lg)[0]))
+    base = np.log(0.5 * DEG)
+    fac = np.linspace(1.3, 2.6, 14)
+    flags = [bool(f(base + np.log(a))[1]) for a in fac]
+    assert flags[0] and not flags[-1]                 # the gate flips inside the range
+    j = flags.index(False)
+    eps = 1e-5
+    for a in (fac[j - 1], 0.5 * (fac[j - 1] + fac[j]), fac[j]):
+        lg = base + np.log(a)
+        _, g = vg(lg)
+        fd = (float(f(lg + eps)[0]) - float(f(lg - eps)[0])) / (2 * eps)
+        assert float(g) == pytest.approx(fd, rel=1e-4, abs=1e-4), a
+    # and the NLL has no jump: consecutive steps of the scan differ smoothly
+    nll = np.array([float(f(base + np.log(a))[0]) for a in np.linspace(fac[j - 1], fac[j], 5)])
+    d2 = np.diff(nll, 2)
+    assert np.max(np.abs(d2)) < 0.5, d2
+
+
+def test_rough_terrain_regression():
+    """Seeded rough ground (sigma 3 cm, length 0.3 m): the pre-issue-15 filter lost the pitch
+    here (4-6 deg in the first 10 s on this terrain, then tens of degrees); with the robust
+    lasers and the roughness prior the error stays below 1 deg RMS and track is kept."""
+    vehicle = V.Vehicle()
+    ter = T.rough(jax.random.PRNGKey(1), extent=(-2.0, 14.0, -1.0, 1.0), sigma=0.03,
+                  correlation_length=0.3)
+    drive = SV.DriveConfig(duration=16.0)
+    truth, inputs = jax.jit(lambda k: SV.simulate_drive(k, ter, vehicle, drive))(
+        jax.random.PRNGKey(2))
+    z0 = float(T.height_at(ter, jnp.array([0.0, 0.0])))
+    prior = V.default_prior(vehicle, z_front=z0, **V.roughness_prior_sigmas(vehicle, 0.03, 0.3))
+    cfg = V.config_for(inputs, vehicle, prior, **V.roughness_config(0.03, 0.3))
+    out = jax.jit(lambda i: V.vertical_filter(V.roughness_noise(0.03, 0.3), i, vehicle, prior,
+                                              cfg))(inputs)
+    err = np.asarray(out.mean[:, 0] - truth.theta_r)
+    sd = np.sqrt(np.asarray(out.var[:, 0]))
+    assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 1.0
+    assert np.rad2deg(np.max(np.abs(err))) < 2.0
+    assert not bool(V.lost_track(err, sd, drive.dt).lost)
+    fl = jax.tree.map(np.asarray, out.flags)
+    assert fl.jump[:, 1].sum() > 5                    # the shallow laser does jump here
+    assert not fl.used[fl.jump[:, 1] | fl.grazing[:, 1], 1].any()

@@ -1,8 +1,11 @@
 """``jaxsam vertical``: the vertical EKF against its baselines (paper Fig. 16-17, sec. IV.B-C).
 
 Simulates ``--runs`` seeded drives over the corridor (flat, a small uphill, a plateau, a
-steeper slope, level again) or along a road with a curb and gravel, filters them all in one
-vmapped call, runs the flat-ground and IMU-only baselines, and writes
+steeper slope, level again), along a road with a curb and gravel, or over rough ground (a
+Gaussian height field of ``--terrain-sigma`` m and ``--terrain-length`` m, one terrain per
+run; the filter's prior and ground noise follow that roughness,
+:mod:`jaxsam.vertical._roughness`), filters them all in one vmapped call, runs the
+flat-ground and IMU-only baselines, and writes
 
 - ``fig16_pitch.png``: body pitch over run 0 (truth, EKF with 2 sigma, IMU, flat ground);
 - ``fig17_ground_profile.png``: the ground profile of run 0 (truth, EKF, baselines) and its
@@ -13,57 +16,33 @@ vmapped call, runs the flat-ground and IMU-only baselines, and writes
   to the last front-wheel position), ``pitch_rmse_ekf``, ``pitch_rmse_imu`` (deg, over all
   steps and runs), ``anees`` (time mean of the per-step ANEES, normalised by the state size)
   and ``anees_bounds`` (its per-step two-sided 95% bounds), plus extras (medians,
-  fraction of steps inside the bounds, flat-ground pitch, timings, flags).
+  fraction of steps inside the bounds, flat-ground pitch, timings, flags), and
+  ``lost_track_fraction``: the fraction of runs whose pitch error stays beyond 3 sigma or
+  2 deg for more than 1 s (:func:`jaxsam.vertical.lost_track`), with ``reinit_per_run``
+  (the filter's own lost-track re-initialisations).
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from ._common import Timer, log, out_dir, save_figure, write_json
 
-SCENARIOS = ("corridor", "curb")
 
 
 def add_arguments(parser):
+    from ..simulation.vertical import SCENARIOS
     parser.add_argument("--scenario", choices=SCENARIOS, default="corridor",
-                        help="corridor (paper Fig. 14-17) or curb road (Fig. 18-19)")
+                        help="corridor (paper Fig. 14-17), curb road (Fig. 18-19) or rough ground")
     parser.add_argument("--runs", type=int, default=200,
                         help="Monte Carlo drives, filtered in one vmapped call (default 200)")
     parser.add_argument("--duration", type=float, default=60.0, help="drive length (s)")
+    parser.add_argument("--terrain-sigma", type=float, default=0.03,
+                        help="rough: height std of the ground (m, default 0.03)")
+    parser.add_argument("--terrain-length", type=float, default=0.3,
+                        help="rough: correlation length of the ground (m, default 0.3)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     parser.add_argument("--out", default="jaxsam-vertical", help="output folder")
-
-
-def _chi2_ppf(p: float, dof: float) -> float:
-    """Wilson-Hilferty chi-square quantile (accurate to <1e-3 relative for dof > 50)."""
-    from statistics import NormalDist
-    z = NormalDist().inv_cdf(p)
-    h = 2.0 / (9.0 * dof)
-    return dof * (1.0 - h + z * math.sqrt(h)) ** 3
-
-
-def make_terrain(scenario: str, key):
-    """The scenario's terrain and the lateral path ``y`` (m) the vehicle drives."""
-    import jax
-    from ..simulation import terrain as T
-    if scenario == "corridor":
-        return T.corridor(), 0.0
-    if scenario == "curb":
-        k1, k2 = jax.random.split(key)
-        extent = (-2.0, 38.0, -5.0, 5.0)
-        road = T.curb_road(k1, extent=extent)
-        xs, ys = T.node_coordinates(road)
-        grade = T.corridor_profile(xs, start=8.0, up_length=6.0, up_slope_deg=1.5,
-                                   plateau_length=5.0, steep_length=4.0, steep_slope_deg=-2.5,
-                                   blend=1.0)
-        grade_t = T.Terrain(jax.numpy.broadcast_to(grade[:, None], road.heights.shape),
-                            road.origin, road.resolution)
-        texture = T.rough(k2, extent=extent, sigma=0.002, correlation_length=0.3)
-        return T.combine(road, grade_t, texture), 0.0
-    raise ValueError(f"unknown scenario {scenario!r}; choose from {SCENARIOS}")
 
 
 def run(args) -> int:
@@ -75,6 +54,7 @@ def run(args) -> int:
 
     import jaxsam  # noqa: F401  (float64)
     from .. import vertical as V
+    from ..montecarlo.chi2 import chi2_quantile
     from ..simulation import vertical as SV
 
     if args.runs < 1:
@@ -84,44 +64,63 @@ def run(args) -> int:
     out = out_dir(args.out)
     key = jax.random.PRNGKey(args.seed)
     k_ter, k_runs = jax.random.split(key)
-    terrain, y = make_terrain(args.scenario, k_ter)
+    rough = args.scenario == "rough"
+    ts, tl = (args.terrain_sigma, args.terrain_length) if rough else (0.0, 1.0)
+    if rough and not (ts >= 0 and tl > 0):
+        raise SystemExit("--terrain-sigma must be >= 0 and --terrain-length > 0 m")
+    terrain_of = lambda k: SV.scenario_terrain(args.scenario, k, terrain_sigma=ts,  # noqa: E731
+                                               terrain_length=tl)[0]
+    terrain, y = SV.scenario_terrain(args.scenario, k_ter, terrain_sigma=ts, terrain_length=tl)
     vehicle = V.Vehicle()
     drive = SV.DriveConfig(duration=args.duration, y=y)
     N, T = args.runs, drive.n_steps
     log(f"{args.scenario}: {N} runs x {T} steps of {drive.dt} s ({args.duration} s drive)")
 
     keys = jax.random.split(k_runs, N)
-    sim = jax.jit(jax.vmap(lambda k: SV.simulate_drive(k, terrain, vehicle, drive)))
+    kt = jax.random.split(k_ter, N)
+    terrains = jax.vmap(terrain_of)(kt) if rough else None   # rough: one terrain per run
+
+    def sim_one(k, kk):
+        ter = terrain_of(kk) if rough else terrain
+        tr, inp = SV.simulate_drive(k, ter, vehicle, drive)
+        return tr, inp, SV.ground_height_along(ter, drive.x_start, y)
+
     with Timer() as t_sim:
-        truth, inputs = sim(keys)
+        truth, inputs, z_start = jax.jit(jax.vmap(sim_one))(keys, kt)
         jax.block_until_ready(inputs)
     log(f"simulated in {t_sim.s:.1f} s")
-    prior = V.default_prior(vehicle, x_front=drive.x_start)
+    prior = V.default_prior(vehicle, x_front=drive.x_start, **V.roughness_prior_sigmas(vehicle, ts, tl))
     cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
-                       grid_resolution=0.05)
-    params = V.NoiseParams()
+                       grid_resolution=0.05, **V.roughness_config(ts, tl))
+    params = V.roughness_noise(ts, tl)
     x_true = jax.vmap(SV.truth_states)(truth)
+    # the run's height datum is its start height (rough: different per run)
+    priors = jax.vmap(lambda z: prior._replace(z_front=z))(z_start)
 
-    filt = jax.jit(jax.vmap(lambda i, tr: V.vertical_filter(params, i, vehicle, prior, cfg,
-                                                              truth=tr)))
+    filt = jax.jit(jax.vmap(lambda i, tr, pr: V.vertical_filter(params, i, vehicle, pr, cfg,
+                                                                  truth=tr)))
     with Timer() as t_compile:
-        est = filt(inputs, x_true)
+        est = filt(inputs, x_true, priors)
         jax.block_until_ready(est)
     with Timer() as t_filter:
-        est = filt(inputs, x_true)
+        est = filt(inputs, x_true, priors)
         jax.block_until_ready(est)
     log(f"EKF: compile + run {t_compile.s:.1f} s, run {t_filter.s:.2f} s for {N} runs")
-    imu = jax.jit(jax.vmap(lambda i: V.imu_only(i, vehicle, cfg, prior)))(inputs)
-    flat = jax.jit(jax.vmap(lambda i: V.flat_ground(i, vehicle, cfg, prior)))(inputs)
+    imu = jax.jit(jax.vmap(lambda i, pr: V.imu_only(i, vehicle, cfg, pr)))(inputs, priors)
+    flat = jax.jit(jax.vmap(lambda i, pr: V.flat_ground(i, vehicle, cfg, pr)))(inputs, priors)
 
     # ---- ground profiles (final grids) against the truth, on a common set of cells
     gx = np.asarray(est.grid.x)
-    z_true = np.asarray(SV.ground_height_along(terrain, jnp.asarray(gx), y))
+    if rough:
+        z_true = np.asarray(jax.vmap(lambda t, x: SV.ground_height_along(t, x, y))(
+            terrains, jnp.asarray(gx)))
+    else:
+        z_true = np.asarray(SV.ground_height_along(terrain, jnp.asarray(gx), y))
     written_ekf = np.asarray((est.grid.writer >= 0) & (est.grid.step >= 0))
     written_imu = np.asarray((imu.grid.writer >= 0) & (imu.grid.step >= 0))
     x_end = np.asarray(est.x_front[:, -1])[:, None]
     cells = written_ekf & written_imu & (gx >= drive.x_start) & (gx <= x_end)
-    z0 = float(prior.z_front)
+    z0 = np.asarray(z_start)[:, None]
 
     def rms(err, mask):
         return float(np.sqrt(np.sum(np.where(mask, err, 0.0) ** 2) / max(np.sum(mask), 1)))
@@ -144,11 +143,15 @@ def run(args) -> int:
     n = x_true.shape[-1]
     nees = np.asarray(est.nees)
     anees_t = nees.mean(axis=0) / n
-    lo, hi = (_chi2_ppf(0.025, N * n) / (N * n), _chi2_ppf(0.975, N * n) / (N * n))
+    lo, hi = (float(chi2_quantile(p, N * n)) / (N * n) for p in (0.025, 0.975))
     inside = float(np.mean((anees_t >= lo) & (anees_t <= hi)))
     per_run = nees.mean(axis=1) / n
     fl = est.flags
     labels = V.group_labels(vehicle.n_lasers)
+    sd_th = np.sqrt(np.asarray(est.var[..., V._model.I_THETA_R]))
+    lt = V.lost_track(th_ekf - th_true, sd_th, drive.dt)
+    lt_deg = V.lost_track(th_ekf - th_true, sd_th, drive.dt, n_sigma=np.inf)
+    lt_sig = V.lost_track(th_ekf - th_true, sd_th, drive.dt, max_error=np.inf)
 
     metrics = {
         "scenario": args.scenario, "runs": N, "steps": T, "dt": drive.dt,
@@ -164,13 +167,25 @@ def run(args) -> int:
         "state_size": n,
         "irregularities_per_run": np.asarray(fl.irregular).sum(axis=(1, 2)).mean(),
         "skipped_per_run": dict(zip(labels, np.asarray(fl.skipped).sum(axis=1).mean(0).tolist())),
+        "lost_track_fraction": float(np.mean(np.asarray(lt.lost))),
+        "lost_track_rule": "pitch error beyond 3 sigma or 2 deg for more than 1 s",
+        "lost_track_fraction_2deg_only": float(np.mean(np.asarray(lt_deg.lost))),
+        "lost_track_fraction_3sigma_only": float(np.mean(np.asarray(lt_sig.lost))),
+        "lost_track_longest_excursion_s": float(np.max(np.asarray(lt.longest))),
+        "lost_runs": np.flatnonzero(np.asarray(lt.lost)).tolist(),
+        "reinit_per_run": float(np.asarray(fl.reinit).sum(axis=1).mean()),
+        "grazing_rejected_per_run": np.asarray(fl.grazing).sum(axis=1).mean(0).tolist(),
+        "jump_reacquired_per_run": np.asarray(fl.jump).sum(axis=1).mean(0).tolist(),
+        "inflated_per_run": dict(zip(labels, np.asarray(fl.inflated).sum(axis=1).mean(0).tolist())),
+        "terrain_sigma": ts, "terrain_length": tl if rough else None,
         "filter_time_s": t_filter.s, "filter_compile_and_run_s": t_compile.s,
         "simulation_time_s": t_sim.s,
     }
     write_json(out / "metrics.json", metrics)
     log(f"ground RMS: EKF {g_ekf:.4f} m, flat {g_flat:.4f} m, IMU-only {g_imu:.4f} m; "
         f"pitch RMS: EKF {p_ekf:.3f} deg, IMU {p_imu:.3f} deg; ANEES {metrics['anees']:.2f} "
-        f"(median {metrics['anees_median_over_time']:.2f}) bounds [{lo:.3f}, {hi:.3f}]")
+        f"(median {metrics['anees_median_over_time']:.2f}) bounds [{lo:.3f}, {hi:.3f}]; "
+        f"lost track {metrics['lost_track_fraction']:.3f}")
 
     # ---- Fig. 16: pitch over the run (run 0)
     t = np.asarray(truth.t[0])
@@ -201,7 +216,7 @@ def run(args) -> int:
                                  gridspec_kw=dict(height_ratios=[2, 1]))
     a1.plot(gx0[m0], z_true[0][m0] * 100, "k", lw=1.2, label="truth")
     a1.plot(gx0[m0], z_imu[0][m0] * 100, color="0.6", lw=0.7, label="IMU only")
-    a1.plot(gx0[m0], np.full(m0.sum(), z0 * 100), color="tab:orange", lw=0.8,
+    a1.plot(gx0[m0], np.full(m0.sum(), z0[0, 0] * 100), color="tab:orange", lw=0.8,
             label="flat-ground assumption")
     a1.plot(gx0[m0], z_ekf[0][m0] * 100, color="tab:blue", lw=1.0, label="EKF")
     if x_irr.size:

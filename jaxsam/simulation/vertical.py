@@ -39,7 +39,8 @@ from ..vertical._filter import FilterInputs
 from ..vertical._model import DEG, Vehicle
 from .terrain import Terrain, height_at, height_gradient, raycast
 
-__all__ = ["DriveConfig", "SensorNoise", "VerticalTruth", "simulate_drive", "truth_states",
+__all__ = ["DriveConfig", "SensorNoise", "VerticalTruth", "simulate_drive", "truth_states", "SCENARIOS",
+           "scenario_terrain",
            "ground_height_along"]
 
 
@@ -250,3 +251,36 @@ def truth_states(truth: VerticalTruth) -> Float[Array, "T n"]:
         cols += [truth.hit_x[:, i] - truth.x_front, truth.hit_z[:, i] - truth.z_front,
                  truth.hit_slope[:, i]]
     return jnp.stack(cols, axis=1)
+
+
+SCENARIOS = ("corridor", "curb", "rough")
+
+
+def scenario_terrain(scenario: str, key: Array, *, terrain_sigma: float = 0.03,
+                     terrain_length: float = 0.3):
+    """The terrain of a named scenario and the lateral path ``y`` (m) the vehicle drives.
+
+    ``corridor``: paper Fig. 14-17; ``curb``: a road with a curb and gravel (Fig. 18-19)
+    on a gentle grade; ``rough``: a Gaussian height field of std ``terrain_sigma`` (m) and
+    correlation length ``terrain_length`` (m) (:func:`jaxsam.simulation.terrain.rough`;
+    jit- and vmap-able over ``key``, one terrain per run).
+    """
+    from . import terrain as T
+    if scenario == "corridor":
+        return T.corridor(), 0.0
+    if scenario == "curb":
+        k1, k2 = jax.random.split(key)
+        extent = (-2.0, 38.0, -5.0, 5.0)
+        road = T.curb_road(k1, extent=extent)
+        xs, _ = T.node_coordinates(road)
+        grade = T.corridor_profile(xs, start=8.0, up_length=6.0, up_slope_deg=1.5,
+                                   plateau_length=5.0, steep_length=4.0, steep_slope_deg=-2.5,
+                                   blend=1.0)
+        grade_t = T.Terrain(jnp.broadcast_to(grade[:, None], road.heights.shape),
+                            road.origin, road.resolution)
+        texture = T.rough(k2, extent=extent, sigma=0.002, correlation_length=0.3)
+        return T.combine(road, grade_t, texture), 0.0
+    if scenario == "rough":
+        return T.rough(key, extent=(-2.0, 38.0, -1.0, 1.0), sigma=terrain_sigma,
+                       correlation_length=terrain_length), 0.0
+    raise ValueError(f"unknown scenario {scenario!r}; choose from {SCENARIOS}")

@@ -19,10 +19,12 @@ shape), then a store into the ground grid (:mod:`._grid`):
    gyro or rear-wheel one inflates the robot angles (a bump). Then every group still beyond
    the gate has its noise inflated until its NIS equals the gate ("inflate to the gate", a
    Huber-like robust kernel: bounded influence, Gaussian inside the gate). **Nothing is
-   skipped**: the IMU and gyro always observe the attitude. Both steps use smooth weights
-   (a logistic step and a softplus of the NIS over the gate, width
-   ``FilterConfig.gate_softness``), so the filter output and its NLL are smooth functions of
-   the noise parameters; the gating decisions have no jumps for ``jax.grad`` to miss.
+   skipped**: the IMU and gyro always observe the attitude. Both steps use C1 weights of
+   the NIS over the gate (a cubic step and a Huber-like ramp of width
+   ``FilterConfig.gate_softness``), so the filter output and its NLL are continuously
+   differentiable in the noise parameters across a gate: no jumps for ``jax.grad`` to miss.
+   (The geometric decisions of step 2 remain discrete; on the corridor they do not move
+   with the noise parameters.)
 4. :func:`update`: one Joseph-form Kalman update (:func:`jaxsam.filters.kalman.condition`,
    shared with EKF SLAM) with the IMU bias a Schmidt consider state while moving.
 
@@ -171,8 +173,9 @@ class FilterConfig(eqx.Module):
         n_cells: number of cells (static: one compile serves runs of one size).
         gate_prob: chi-square gate probability per measurement group.
         gate_softness: width ``tau`` of the smooth gate, relative to the gate: the element /
-            robot inflation weight is ``sigmoid((NIS/gate - 1) / (2 tau))`` and the robust
-            noise inflation ``1 + tau softplus((NIS/gate - 1) / tau)``.
+            robot inflation weight is ``smooth_step((NIS/gate - 1) / (2 tau))`` and the robust
+            noise inflation ``1 + tau smooth_relu((NIS/gate - 1) / tau)`` (both C1, exactly
+            0 / 1 below ``(1 - tau) gate``: a filter well inside its gates is an exact EKF).
         irregularity_height / irregularity_slope / irregularity_distance: std (m, -, m)
             added to the predicted element height / slope / hit distance when its gate
             fires (paper Fig. 12: a step, a crest or an object moved the hit).
@@ -180,8 +183,8 @@ class FilterConfig(eqx.Module):
             angle (and that over 0.2 s to their rates) when the IMU, gyro or rear-wheel gate
             fires (a bump under the wheels).
         min_incidence: smallest beam-to-ground angle (rad) at which a range is used.
-        jump_distance: a range whose hit point lies more than this (m, along x) from the
-            predicted one is a jump to other ground: its element is reacquired.
+        jump_distance: a range whose hit point lies more than this (m, along x) beyond 3
+            sigma of the predicted one is a jump to other ground: its element is reacquired.
         reacquire_after: a laser rejected (beyond its gate) this many steps in a row is
             reacquired too.
         reinit_after: seconds of the IMU beyond its gate before the filter declares its
@@ -431,6 +434,18 @@ def _nis_groups(nu, S, lay: _Layout):
     return jnp.concatenate(out)
 
 
+def smooth_step(u):
+    """C1 step with compact support: 0 for ``u <= -1``, 1 for ``u >= 1``, cubic between."""
+    t = jnp.clip(0.5 * (u + 1.0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def smooth_relu(u):
+    """C1 ramp with compact support: 0 for ``u <= -1``, ``u`` for ``u >= 1``,
+    ``(u + 1)^2 / 4`` between (the integral of a linear step; Huber-like)."""
+    return jnp.where(u >= 1.0, u, 0.25 * jnp.clip(u + 1.0, 0.0, None) ** 2)
+
+
 # --------------------------------------------------------------------------- the four steps
 
 
@@ -505,7 +520,10 @@ def reacquire(state: FilterState, ranges: Array, beam_ok: Array, params: NoisePa
     for i in range(vehicle.n_lasers):
         ri = jnp.where(rng_ok[i], ranges[i], 1.0)
         g0 = _hit_of(vehicle, x, ri, i)
-        jump = rng_ok[i] & beam_ok[i] & (jnp.abs(g0[0] - x[M.i_d(i)]) > cfg.jump_distance)
+        # a shift the element's own uncertainty does not explain (3 sigma) by more than
+        # jump_distance
+        thr = cfg.jump_distance + 3.0 * jnp.sqrt(P[M.i_d(i), M.i_d(i)])
+        jump = rng_ok[i] & beam_ok[i] & (jnp.abs(g0[0] - x[M.i_d(i)]) > thr)
         reinit = rng_ok[i] & (~beam_ok[i] | jump | (state.misses[i] >= cfg.reacquire_after))
         Jx = jax.jacfwd(_hit_of, argnums=1)(vehicle, x, ri, i)
         Jr = jax.jacfwd(_hit_of, argnums=2)(vehicle, x, ri, i)
@@ -590,7 +608,7 @@ def gate(P: Array, obs: Observation, vehicle: Vehicle, cfg: FilterConfig) -> Gat
     Rv = jnp.where(v, obs.R, 1.0)
     gvalid = v[lay.first_row]
     nis1 = _nis_groups(nu, Hv @ P @ Hv.T + jnp.diag(Rv), lay)
-    rho = jnp.where(gvalid, jax.nn.sigmoid((nis1 / k - 1.0) / (2.0 * tau)), 0.0)
+    rho = jnp.where(gvalid, smooth_step((nis1 / k - 1.0) / (2.0 * tau)), 0.0)
     irr = 1.0 - (1.0 - rho[:nl]) * (1.0 - rho[jnp.asarray(lay.grid)])
     bump = 1.0 - (1.0 - rho[lay.imu]) * (1.0 - rho[lay.gyro]) * (1.0 - rho[lay.wheel])
     infl = jnp.zeros(n)
@@ -603,7 +621,7 @@ def gate(P: Array, obs: Observation, vehicle: Vehicle, cfg: FilterConfig) -> Gat
     P2 = P + jnp.diag(infl)
     S2 = Hv @ P2 @ Hv.T + jnp.diag(Rv)
     nis2 = _nis_groups(nu, S2, lay)
-    lam = 1.0 + tau * jax.nn.softplus((nis2 / k - 1.0) / tau)
+    lam = 1.0 + tau * smooth_relu((nis2 / k - 1.0) / tau)
     lam = jnp.where(gvalid, lam, 1.0)
     # noise inflated so that the group's S block is lam times larger: NIS -> NIS / lam
     R = jnp.diag(Rv) + lay.same_group * S2 * (lam[lay.row_group] - 1.0)[:, None]

@@ -61,7 +61,7 @@ def test_sensor_noise_statistics_and_seeding(drive):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scenario", ["corridor", "curb"])
+@pytest.mark.parametrize("scenario", ["corridor", "curb", "rough"])
 def test_experiment_writes_metrics_and_figures(tmp_path, scenario):
     from jaxsam.cli import main
     out = tmp_path / scenario
@@ -69,9 +69,10 @@ def test_experiment_writes_metrics_and_figures(tmp_path, scenario):
                  "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     for k in ("ground_rmse_ekf", "ground_rmse_flat", "ground_rmse_imu", "pitch_rmse_ekf",
-              "pitch_rmse_imu", "anees", "anees_bounds"):
+              "pitch_rmse_imu", "anees", "anees_bounds", "lost_track_fraction"):
         assert k in m, k
     assert len(m["anees_bounds"]) == 2 and m["anees_bounds"][0] < 1.0 < m["anees_bounds"][1]
     assert m["pitch_rmse_ekf"] < m["pitch_rmse_imu"]
+    assert m["lost_track_fraction"] == 0.0
     for f in ("fig16_pitch.png", "fig17_ground_profile.png", "anees.png"):
         assert (out / f).stat().st_size > 10_000

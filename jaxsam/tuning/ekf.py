@@ -1,9 +1,11 @@
 """Loss (c): the innovation negative log-likelihood of the vertical EKF (paper section IV.B-C).
 
 The filter is :func:`jaxsam.vertical.vertical_filter` (one ``lax.scan``); its innovation
-NLL ``sum_k 0.5 (nu' S^-1 nu + log det 2 pi S)`` is a smooth function of the noise
-parameters for fixed gating decisions, and reverse mode goes straight through the scan
-(no implicit differentiation needed: a filter has no inner optimisation).
+NLL ``sum_k 0.5 (nu' S^-1 nu + log det 2 pi S)`` is continuously differentiable in the
+noise parameters with gating on: the gates are C1 (an innovation beyond its gate inflates
+its noise to the gate through a Huber-like ramp, issue 15), so a gate event that moves
+with the parameters no longer makes the NLL jump. Reverse mode goes straight through the
+scan (no implicit differentiation needed: a filter has no inner optimisation).
 
 By default the NLL counts only the **sensor rows** (laser range with its eq. 22 pseudo
 row, IMU, gyro: ``FilterOutput.nll_sensors``, each step's innovation density marginalised

@@ -183,11 +183,11 @@ class FilterConfig(eqx.Module):
             angle (and that over 0.2 s to their rates) when the IMU, gyro or rear-wheel gate
             fires (a bump under the wheels).
         min_incidence: smallest beam-to-ground angle (rad) at which a range is used.
-        jump_distance: a range whose hit point lies more than this (m, along x) from the
-            predicted one is a jump to other ground: its element is reacquired. On rough
-            ground this also keeps the shallow laser's range only where the element's line
-            still predicts it (3 cm: about 30% of laser 1's steps are rejected at sigma 3 cm,
-            length 0.3 m).
+        jump_distance: a range whose hit point lies more than this (m, along x) beyond 3
+            sigma of the predicted one is a jump to other ground: its element is reacquired.
+            (A fixed 3 cm test without the 3 sigma, measured on 200 runs: rough ground
+            lost-track 0.525 instead of 0.915, but the corridor's ground RMSE doubles,
+            0.080 m against 0.047 m, as laser 1's ordinary prediction errors reacquire.)
         reacquire_after: a laser rejected (beyond its gate) this many steps in a row is
             reacquired too.
         reinit_after: seconds of the IMU beyond its gate before the filter declares its
@@ -513,10 +513,9 @@ def _hit_of(vehicle, x, r, i):
 
 
 def reacquire(state: FilterState, ranges: Array, beam_ok: Array, params: NoiseParams,
-              vehicle: Vehicle, cfg: FilterConfig, k=1) -> tuple[FilterState, Array, Array]:
+              vehicle: Vehicle, cfg: FilterConfig) -> tuple[FilterState, Array, Array]:
     """Re-initialise the ground elements of lasers that are grazing (``~beam_ok``), jumped, or
-    lost (see the module docstring); ``k`` is the step index. Returns ``(state, reinit,
-    jump)`` (``(n_lasers,)``)."""
+    lost (see the module docstring). Returns ``(state, reinit, jump)`` (``(n_lasers,)``)."""
     x, P = state.mean, state.cov
     eye = jnp.eye(x.shape[0])
     rng_ok = jnp.isfinite(ranges) & (ranges > 0)
@@ -524,10 +523,10 @@ def reacquire(state: FilterState, ranges: Array, beam_ok: Array, params: NoisePa
     for i in range(vehicle.n_lasers):
         ri = jnp.where(rng_ok[i], ranges[i], 1.0)
         g0 = _hit_of(vehicle, x, ri, i)
-        # the hit moved by more than jump_distance from the predicted one (not tested on
-        # the first step, whose elements come from the prior, not from a range)
-        jump = rng_ok[i] & beam_ok[i] & (jnp.abs(g0[0] - x[M.i_d(i)]) > cfg.jump_distance) \
-            & (k > 0)
+        # a shift the element's own uncertainty does not explain (3 sigma) by more than
+        # jump_distance
+        thr = cfg.jump_distance + 3.0 * jnp.sqrt(P[M.i_d(i), M.i_d(i)])
+        jump = rng_ok[i] & beam_ok[i] & (jnp.abs(g0[0] - x[M.i_d(i)]) > thr)
         reinit = rng_ok[i] & (~beam_ok[i] | jump | (state.misses[i] >= cfg.reacquire_after))
         Jx = jax.jacfwd(_hit_of, argnums=1)(vehicle, x, ri, i)
         Jr = jax.jacfwd(_hit_of, argnums=2)(vehicle, x, ri, i)
@@ -711,7 +710,7 @@ def filter_step(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig, state:
     nl = lay.nl
     g1 = cfg.gates[0]
     state, beam_ok = predict(state, d, params, vehicle, cfg)
-    state, reinit, jump = reacquire(state, d.ranges, beam_ok, params, vehicle, cfg, d.k)
+    state, reinit, jump = reacquire(state, d.ranges, beam_ok, params, vehicle, cfg)
     rng_ok = jnp.isfinite(d.ranges) & (d.ranges > 0)
     obs = observe(state, d, rng_ok & beam_ok & ~reinit, params, vehicle, cfg)
     g = gate(state.cov, obs, vehicle, cfg)

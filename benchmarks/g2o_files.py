@@ -48,7 +48,8 @@ from pathlib import Path
 import numpy as np
 
 import jaxsam  # noqa: F401  (float64)
-from jaxsam.experiments.solve import _timed_compiled, make_solver
+from jaxsam.datasets.g2o import timed_compiled as _timed_compiled
+from jaxsam.horizontal.auto import make_solver
 from jaxsam.horizontal import Values, solve
 from jaxsam.io.g2o import from_gtsam, g2o_chi2, read_g2o, to_gtsam
 
@@ -171,7 +172,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("files", nargs="*", help="g2o files or names (%s); default all three"
                    % ", ".join(DEFAULT))
-    p.add_argument("--linear-solver", default="auto", choices=("dense", "chain", "pcg", "auto"))
+    p.add_argument("--linear-solver", default="auto", choices=("dense", "chain", "sparse", "pcg", "auto"))
     p.add_argument("--max-iters", type=int, default=100)
     p.add_argument("--json", help="write the figures as JSON here")
     p.add_argument("--no-gtsam", action="store_true", help="jaxsam only")

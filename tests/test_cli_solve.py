@@ -163,20 +163,18 @@ def test_help_mentions_batch_outputs(capsys):
 
 
 def test_make_solver_choices(files):
-    from jaxsam.experiments.solve import _chain_schur, make_solver
-    from jaxsam.horizontal import DenseCholesky, GaussNewton, LevenbergMarquardt
+    from jaxsam.horizontal import ChainSchur, DenseCholesky, GaussNewton, LevenbergMarquardt, SparseCholesky
+    from jaxsam.horizontal.auto import make_solver
 
     g = _read(files["a"])
     s = make_solver("gn", 7, "auto", g.problem)
     assert isinstance(s, GaussNewton) and s.max_iters == 7
     assert isinstance(s.linear_solver, DenseCholesky)  # small problem: dense
     assert isinstance(make_solver("lm", 5, "dense", g.problem), LevenbergMarquardt)
-    cls = _chain_schur()
-    if cls is None:
-        with pytest.raises(ValueError, match="not available"):
-            make_solver("lm", 5, "chain", g.problem)
-    else:
-        assert isinstance(make_solver("lm", 5, "chain", g.problem).linear_solver, cls)
+    assert isinstance(make_solver("lm", 5, "chain", g.problem).linear_solver, ChainSchur)
+    assert isinstance(make_solver("lm", 5, "sparse", g.problem).linear_solver, SparseCholesky)
+    with pytest.raises(ValueError, match="needs the problem"):
+        make_solver("lm", 5, "sparse")
     with pytest.raises(ValueError, match="unknown method"):
         make_solver("cg", 5, "dense", g.problem)
     with pytest.raises(ValueError, match="max-iters"):
@@ -191,10 +189,6 @@ def test_empty_file_is_an_error(tmp_path, capsys):
 
 
 def test_batch_with_chain_solver_and_gauss_newton(files, reference, tmp_path, capsys):
-    from jaxsam.experiments.solve import _chain_schur
-
-    if _chain_schur() is None:
-        pytest.skip("jaxsam.horizontal.structured.ChainSchur not available")
     rep = tmp_path / "chain.json"
     assert main(["solve", "--batch", str(files["a"]), str(files["b"]), "--method", "gn",
                  "--linear-solver", "chain", "--json", str(rep)]) == 0

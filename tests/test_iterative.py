@@ -100,13 +100,16 @@ def test_bad_options_raise():
         BlockJacobiPCG(rtol=0.0)
 
 
-def test_make_solver_auto_picks_pcg_for_large_border(monkeypatch):
-    from jaxsam.experiments import solve as S
+def test_auto_picks_chain_then_pcg_by_cost(monkeypatch):
+    from jaxsam.horizontal import auto as A
     p, _ = _loop_graph()
-    monkeypatch.setattr(S, "_DENSE_MAX", 10)
-    assert type(S.make_solver("lm", 10, "auto", p).linear_solver).__name__ == "ChainSchur"
-    monkeypatch.setattr(S, "_CHAIN_FLOPS_MAX", 1.0)
-    assert type(S.make_solver("lm", 10, "auto", p).linear_solver).__name__ == "BlockJacobiPCG"
-    assert type(S.make_solver("lm", 10, "pcg").linear_solver).__name__ == "BlockJacobiPCG"
+    monkeypatch.setattr(A, "SMALL", 10)
+    assert type(A.make_solver("lm", 10, "auto", p).linear_solver).__name__ == "ChainSchur"
+    # a chain step made dearer than PCG's: the cost model moves to the cheapest other candidate
+    monkeypatch.setattr(A, "CHAIN_EASY", 0.0)
+    monkeypatch.setattr(A, "CHAIN_RATE", 1e-3)
+    monkeypatch.setattr(A, "PCG_ITERATIONS", 1)
+    assert type(A.make_solver("lm", 10, "auto", p, dense=False).linear_solver).__name__ == "BlockJacobiPCG"
+    assert type(A.make_solver("lm", 10, "pcg").linear_solver).__name__ == "BlockJacobiPCG"
     with pytest.raises(ValueError, match="unknown linear solver"):
-        S.make_solver("lm", 10, "qr", p)
+        A.make_solver("lm", 10, "qr", p)

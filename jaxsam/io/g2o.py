@@ -30,6 +30,7 @@ runs outside ``jit``.
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import dataclass, field
 
@@ -352,6 +353,9 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
         # the gauge rule of make_problem: one fixed pose per component with no FIX or prior
         lay = Layout((Pose2, Point2), (int(pid.size), int(lid.size)))
         (fixed_p, fixed_l), notes = gauge_from_graph(lay, groups, [fixed_p, fixed_l])
+        ids = {"pose": pid, "point": lid}
+        notes = [n_ + " (g2o id " + ", ".join(str(int(ids[k][int(i)])) for k, i in
+                                             re.findall(r"\b(pose|point) (\d+)\b", n_)) + ")" for n_ in notes]
         note = "; ".join(notes)
         for n_ in notes:
             warnings.warn(f"{name}: jaxsam: {n_}", stacklevel=3)

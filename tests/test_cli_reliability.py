@@ -85,18 +85,35 @@ def test_out_existing_file_and_huge_vertex_id(tmp_path, capsys, monkeypatch):
         main(["solve", str(g), "--debug"])
 
 
-def test_failed_solve_exits_3_and_writes_nothing(tmp_path, capsys):
-    """The issue's reproduction: an isolated vertex takes the gauge, GN fails (singular)."""
+def test_isolated_vertex_gives_the_clean_answer(tmp_path, capsys):
+    """The issue's reproduction: an isolated vertex no longer takes the gauge of the graph
+    (each component gets its own), so the solve equals the clean file's."""
     src = DATA / "g2o" / "simulation-pose-landmark.g2o"
     if not src.exists():
         pytest.skip(f"{src} not found (set JAXSAM_DATA)")
     u = tmp_path / "u.g2o"
-    u.write_text("VERTEX_SE2 0 0 0 0\n" + src.read_text())
+    text = src.read_text()
+    ids = [int(l.split()[1]) for l in text.splitlines() if l.startswith("VERTEX")]
+    u.write_text(f"VERTEX_SE2 {max(ids) + 1} 0 0 0\n" + text)
+    out, rep, ref = tmp_path / "out.g2o", tmp_path / "r.json", tmp_path / "ref.json"
+    assert main(["solve", str(u), "--method", "gn", "-o", str(out), "--json", str(rep)]) == 0
+    err = capsys.readouterr().err
+    assert "in no edge and are held fixed" in err
+    assert main(["solve", str(src), "--method", "gn", "--json", str(ref)]) == 0
+    capsys.readouterr()
+    a, b = json.loads(rep.read_text()), json.loads(ref.read_text())
+    assert a["final_chi2"] == pytest.approx(b["final_chi2"], rel=1e-10)
+
+
+def test_failed_solve_exits_3_and_writes_nothing(tmp_path, capsys):
+    """A solve whose cost is not finite fails: exit 3, -o not written (unless asked)."""
+    u = tmp_path / "u.g2o"
+    u.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 0 0 0\nFIX 0\n"
+                 "EDGE_SE2 0 1 5 0 0 1e308 0 0 1e308 0 1e308\n")
     out, rep = tmp_path / "out.g2o", tmp_path / "r.json"
     rc = main(["solve", str(u), "--method", "gn", "-o", str(out), "--json", str(rep)])
     err = capsys.readouterr().err
     assert rc == 3 and "the solve failed" in err and "not written" in err
-    assert "2 connected components; 1 of them have no FIX" in err  # the warning
     assert not out.exists()
     assert json.loads(rep.read_text())["status"] == "failed"
     rc = main(["solve", str(u), "--method", "gn", "-o", str(out), "--write-unconverged"])

@@ -19,8 +19,8 @@ covariance is ``R3(z_psi)^T Sigma_k R3(z_psi)`` (as :func:`jaxsam.horizontal.mot
 So all three estimators see the same models and noise.
 
 Truth: Bailey and Huang drive noise-free controls (same truth in every trial, as in
-Bailey's simulator); the C-SAM scenario (vehicle P of :mod:`jaxsam.simulation.two_vehicles`)
-perturbs the truth per trial instead. Association is known; visibility is static.
+Bailey's simulator); the C-SAM scenario (vehicle P or Q of
+:mod:`jaxsam.simulation.two_vehicles`, in its own frame) perturbs the truth per trial instead. Association is known; visibility is static.
 """
 
 from __future__ import annotations
@@ -209,16 +209,25 @@ def csam_scenario(scenario=None, vehicle: int = 0) -> SlamScenario:
     """One vehicle of the two-vehicle C-SAM scenario (constant-turn model, eq. 4-7 and 11).
 
     The single-vehicle problem (no rendezvous, no anchors): the filters have no
-    counterpart of the team's anchor variables, so the comparison is per vehicle. Use
-    ``vehicle=0`` (P): the default scenario's unmodelled slip episode is on Q.
+    counterpart of the team's anchor variables, so the comparison is per vehicle.
+    Everything is in the vehicle's own frame (its first pose is the identity): the truth
+    (``truth_local``) and the landmarks, moved from the world (P) frame into the vehicle's
+    frame through its true first pose (fixed, the nominal start, in every trial).
+
+    ``scenario=None`` is :class:`jaxsam.simulation.two_vehicles.Scenario` without the
+    unmodelled slip episode (``slip_vehicle=-1``): a consistency study wants the model to
+    match the simulator. Pass a scenario with ``slip_vehicle`` set to study the slip.
     """
+    from ..geometry import compose, inverse, transform_point
     from ..simulation import two_vehicles as tv
 
-    sc = tv.Scenario() if scenario is None else scenario
+    sc = tv.Scenario(slip_vehicle=-1) if scenario is None else scenario
     L = tv.make_layout(sc)
     T = sc.num_steps
+    start = L.nominal[vehicle, 0]  # the true first pose (the simulator starts on the nominal one)
+    landmarks_local = transform_point(inverse(start), L.landmarks)
     keep = np.asarray(L.obs_pose[vehicle]) > 0  # the filters start after the first pose
-    layout = make_layout(jnp.zeros(3), L.landmarks, np.asarray(L.obs_pose[vehicle])[keep],
+    layout = make_layout(jnp.zeros(3), landmarks_local, np.asarray(L.obs_pose[vehicle])[keep],
                          np.asarray(L.obs_landmark[vehicle])[keep], T, sc.dt)
     sig = sc.motion_sigmas
 
@@ -232,7 +241,9 @@ def csam_scenario(scenario=None, vehicle: int = 0) -> SlamScenario:
 
     info = dict(config={k: v for k, v in sc._asdict().items()}, num_epochs=T,
                 num_landmarks=layout.num_landmarks, num_observations=int(layout.obs_pose.size),
-                truth=np.asarray(L.nominal[vehicle]), landmarks=np.asarray(layout.landmarks))
+                vehicle=int(vehicle),
+                truth=np.asarray(compose(inverse(start)[None], L.nominal[vehicle])),
+                landmarks=np.asarray(layout.landmarks))
     return SlamScenario("csam", layout, simulate, info)
 
 
@@ -249,4 +260,5 @@ def make_scenario(name: str, **overrides) -> SlamScenario:
         return huang_scenario(_huang.HuangConfig(**overrides))
     from ..simulation import two_vehicles as tv
     vehicle = overrides.pop("vehicle", 0)
+    overrides.setdefault("slip_vehicle", -1)   # matched model unless the slip is asked for
     return csam_scenario(tv.Scenario(**overrides), vehicle=vehicle)

@@ -6,7 +6,8 @@ with the constant-turn model (eq. 4); the *nominal* controls (what odometry and 
 report, ``vlat = 0``) come from a steering law on the noise-free trajectory, and the true
 motion adds the process noise of eq. 7, ``w ~ N(0, diag(sigma_v^2, sigma_vlat^2,
 sigma_omega^2))``, with an optional late bad-slip episode (lateral slip far beyond
-``sigma_vlat``, unmodelled by the estimator, as in Fig. 7).
+``sigma_vlat``, unmodelled by the estimator). As in the paper, the episode is on **P** by
+default (Fig. 7: P's map is the bad one) and Q is calm (Fig. 8).
 
 Which landmark each pose sees, and when the vehicles see each other (rendezvous: within
 range and each inside the other's field of view, mutual), is decided on the nominal
@@ -30,7 +31,7 @@ from ..horizontal.observation import range_bearing
 
 MIN_RANGE = 0.3  # m: nothing closer is detected (the vehicle body; a paper roll is ~0.2 m wide)
 
-__all__ = ["Scenario", "Layout", "TwoVehicleData", "make_layout", "simulate", "default_scenario"]
+__all__ = ["Scenario", "Layout", "TwoVehicleData", "make_layout", "simulate", "default_scenario", "motion_noise"]
 
 
 class Scenario(NamedTuple):
@@ -51,7 +52,7 @@ class Scenario(NamedTuple):
     rendezvous_range: float = 4.5   # m
     max_rendezvous: int = 5         # mutual pairs kept (spread over the run)
     start_Q: tuple = (6.0, 4.0, float(np.pi))    # Q's first pose in P's frame
-    slip_vehicle: int = 1           # which vehicle slips badly (0 = P, 1 = Q, -1 none)
+    slip_vehicle: int = 0           # which vehicle slips badly (0 = P as in paper Fig. 7, 1 = Q, -1 none)
     slip_window: tuple = (0.75, 0.85)            # fraction of the run
     slip_sigma: float = 0.15        # m/s lateral slip std during the episode (unmodelled)
     seed: int = 0                   # layout seed (landmarks)
@@ -213,15 +214,25 @@ def simulate(key, scenario: Scenario, layout: Layout | None = None) -> TwoVehicl
     return _simulate(key, scenario, arrays)
 
 
+def motion_noise(key, scenario: Scenario, slip_mask) -> jax.Array:
+    """``(2, T-1, 3)`` true minus nominal controls: the process noise of eq. 7, with the
+    lateral component replaced by the bad-slip draw (std ``slip_sigma``) where ``slip_mask``.
+
+    ``key`` is the trial's motion key; the process noise and the slip draws come from two
+    independent sub-keys (``jax.random.split(key)``), never from one key reused.
+    """
+    k_w, k_slip = jax.random.split(key)
+    sig = scenario.motion_sigmas
+    T = scenario.num_steps
+    w = jax.random.normal(k_w, (2, T - 1, 3)) * sig[None, None, :]
+    slip = jax.random.normal(k_slip, (2, T - 1)) * scenario.slip_sigma
+    return w.at[..., 1].set(jnp.where(slip_mask > 0, slip, w[..., 1]))
+
+
 @partial(jax.jit, static_argnums=1)
 def _simulate(key, scenario: Scenario, layout: Layout) -> TwoVehicleData:
     k_motion, k_obs, k_rdv = jax.random.split(key, 3)
-    sig = scenario.motion_sigmas
-    T = scenario.num_steps
-    w = jax.random.normal(k_motion, (2, T - 1, 3)) * sig[None, None, :]
-    w = w.at[..., 1].set(jnp.where(layout.slip_mask > 0, jax.random.normal(k_motion, (2, T - 1)) *
-                                   scenario.slip_sigma, w[..., 1]))
-    true_u = layout.controls + w
+    true_u = layout.controls + motion_noise(k_motion, scenario, layout.slip_mask)
     x0 = layout.nominal[:, 0]
 
     def run(x0v, uv):

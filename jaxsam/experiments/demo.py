@@ -1,15 +1,22 @@
 """``jaxsam demo``: two vehicles P and Q, each vehicle's own map and the joint C-SAM map.
 
-Reproduces the paper's Fig. 7-8 (each vehicle's map, Q's in its own frame, with the late
-bad-slip episode on Q) and Fig. 5 (the joint map in P's frame after C-SAM) with 2-sigma
-covariance ellipses, and writes ``metrics.json``:
+Reproduces the paper's Fig. 7 (P's own map; P slips badly late in its run), Fig. 8 (Q's own
+map, a calm run, in Q's frame) and Fig. 5 (the joint map in P's frame after C-SAM), with
+2-sigma covariance ellipses, for ``--seed`` (figures), and the accuracy over ``--seeds``
+trials (seeds ``seed .. seed + seeds - 1``; same layout, new noise). ``metrics.json``:
 
-- ``pose_rmse_P_alone``, ``pose_rmse_Q_alone``: position RMSE (m) of each vehicle's own SAM
-  against the truth in its own frame (no alignment is estimated alone);
-- ``pose_rmse_P_joint``, ``pose_rmse_Q_joint``: the same in P's frame from the joint solve,
-  Q's poses through the estimated anchor;
-- ``landmark_rmse_joint``: landmark position RMSE (m) of the joint map, P's frame;
-- ``final_chi2``, ``dof`` of the joint solve; ``anchor_error`` (m, rad); timings.
+- ``pose_rmse_{P,Q}_{alone,joint}``: position RMSE (m) of each vehicle's trajectory **in its
+  own frame** after the same best-fit SE(2) alignment to the truth
+  (:func:`jaxsam.montecarlo.metrics.aligned_rmse`), alone (the vehicle's own SAM) and joint
+  (its poses in the C-SAM solve, which keeps each vehicle's poses in its frame), mean over
+  the seeds; ``rpe10_{P,Q}_{alone,joint}``: relative pose error over 10 steps (m, frame-free);
+  ``per_seed``: the table of these per seed;
+- ``chi2_per_dof`` of the joint solve (mean over the seeds) with ``chi2_per_dof_bounds``, its
+  two-sided 95% band for a model that matches the simulator (``--no-slip``: it should lie
+  inside; with the slip it lies above: the slip is unmodelled); ``chi2_by_kind``: chi2 and
+  residual count per factor kind (summed over the seeds);
+- unchanged from before, for ``--seed``: ``landmark_rmse_joint`` (P's frame),
+  ``final_chi2``, ``dof``, ``anchor_error_*``, timings.
 """
 
 from __future__ import annotations
@@ -18,17 +25,48 @@ import numpy as np
 
 from ._common import Timer, log, out_dir, save_figure, write_json
 
+KINDS = ("motion", "landmarks_P", "landmarks_Q", "rendezvous")
+
 
 def add_arguments(parser):
     parser.add_argument("--out", default="jaxsam-demo", help="output folder (default ./jaxsam-demo)")
-    parser.add_argument("--seed", type=int, default=1, help="trial seed (noise), default 1")
+    parser.add_argument("--seed", type=int, default=1, help="first trial seed (noise), default 1; its maps are drawn")
+    parser.add_argument("--seeds", type=int, default=8, help="trials averaged in the metrics (default 8)")
     parser.add_argument("--steps", type=int, default=100, help="poses per vehicle (default 100)")
-    parser.add_argument("--no-slip", action="store_true", help="disable Q's late bad-slip episode")
+    parser.add_argument("--no-slip", action="store_true", help="no bad-slip episode: the model matches the simulator")
 
 
 def _rmse(a, b):
     a, b = np.asarray(a), np.asarray(b)
     return float(np.sqrt(np.mean(np.sum((a[..., :2] - b[..., :2]) ** 2, -1))))
+
+
+def _trial(sc, layout, data):
+    """Alone and joint solves of one trial and their accuracy figures."""
+    from ..horizontal import dof, solve
+    from ..horizontal.csam import joint_problem, vehicle_problem
+    from ..montecarlo.metrics import aligned_rmse, chi2_by_group, relative_error
+
+    T = sc.num_steps
+    row, alone = {}, []
+    for v, name in enumerate("PQ"):
+        cp = vehicle_problem(sc, layout, data, v)
+        s = solve(cp.problem, cp.init)
+        alone.append((cp, s))
+        row[f"pose_rmse_{name}_alone"] = float(aligned_rmse(s.values.poses, data.truth_local[v]))
+        row[f"rpe10_{name}_alone"] = float(relative_error(data.truth_local[v], s.values.poses))
+        row[f"chi2_per_dof_{name}_alone"] = float(s.cost) / float(dof(cp.problem))
+    cp = joint_problem(sc, layout, data)
+    s = solve(cp.problem, cp.init)
+    poses = np.asarray(s.values.poses)
+    for v, name in enumerate("PQ"):
+        own = poses[v * T:(v + 1) * T]        # the joint solve keeps each vehicle's poses in its frame
+        row[f"pose_rmse_{name}_joint"] = float(aligned_rmse(own, data.truth_local[v]))
+        row[f"rpe10_{name}_joint"] = float(relative_error(data.truth_local[v], own))
+    d = int(dof(cp.problem))
+    row.update(chi2=float(s.cost), dof=d, chi2_per_dof=float(s.cost) / d, converged=bool(s.converged))
+    row["chi2_by_kind"] = chi2_by_group(cp.problem, s.values, KINDS)
+    return row, alone, cp, s
 
 
 def run(args) -> int:
@@ -39,89 +77,90 @@ def run(args) -> int:
 
     import jaxsam  # noqa: F401  (float64)
     from ..geometry import compose, inverse, transform_point
-    from ..horizontal import dof, marginal_covariances, solve
-    from ..horizontal.csam import joint_problem, vehicle_problem
+    from ..horizontal import marginal_covariances, solve
+    from ..montecarlo.metrics import align_se2, chi2_per_dof_bounds
     from ..plotting import plot_map
     from ..simulation.two_vehicles import Scenario, make_layout, simulate
 
+    if args.seeds < 1:
+        raise SystemExit("jaxsam demo: --seeds must be >= 1")
     out = out_dir(args.out)
-    sc = Scenario(num_steps=args.steps, slip_vehicle=-1 if args.no_slip else 1)
+    sc = Scenario(num_steps=args.steps, slip_vehicle=-1 if args.no_slip else 0)
     layout = make_layout(sc)
-    data = simulate(jax.random.PRNGKey(args.seed), sc, layout)
     T = sc.num_steps
-    log(f"scenario: 2 x {T} poses, {sc.num_landmarks} landmarks, "
-        f"{layout.rdv_time.size} mutual rendezvous at steps {layout.rdv_time.tolist()}")
+    log(f"scenario: 2 x {T} poses, {sc.num_landmarks} landmarks, {layout.rdv_time.size} mutual rendezvous at "
+        f"steps {layout.rdv_time.tolist()}; {'no slip' if args.no_slip else 'bad slip on P (paper Fig. 7)'}")
 
-    alone, alone_cov = [], []
-    for v, name in enumerate("PQ"):
-        cp = vehicle_problem(sc, layout, data, v)
-        with Timer() as t:
-            s = solve(cp.problem, cp.init)
-            s.cost.block_until_ready()
-        pc, lc = marginal_covariances(cp.problem, s.values, poses=np.arange(T), points=np.arange(cp.problem.num_points))
-        log(f"{name} alone: chi2 {float(s.initial_cost):.1f} -> {float(s.cost):.1f} in "
-            f"{int(s.iterations)} iterations ({t.s:.2f} s incl. compile)")
-        alone.append((cp, s))
-        alone_cov.append((pc, lc))
-
-    cp = joint_problem(sc, layout, data)
-    with Timer() as t_first:
-        s = solve(cp.problem, cp.init)
-        s.cost.block_until_ready()
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    rows = []
+    with Timer() as t_all:
+        for i, seed in enumerate(seeds):
+            data = simulate(jax.random.PRNGKey(seed), sc, layout)
+            row, alone, cp, s = _trial(sc, layout, data)
+            rows.append(dict(seed=seed, **row))
+            if i == 0:
+                first = (data, alone, cp, s)
+            log(f"seed {seed}: P alone/joint {row['pose_rmse_P_alone']:.4f}/{row['pose_rmse_P_joint']:.4f} m, "
+                f"Q alone/joint {row['pose_rmse_Q_alone']:.4f}/{row['pose_rmse_Q_joint']:.4f} m, "
+                f"chi2/dof {row['chi2_per_dof']:.3f}")
+    data, alone, cp, s = first
     with Timer() as t_run:
-        s = solve(cp.problem, cp.init)
-        s.cost.block_until_ready()
-    aP, aQ = cp.anchors
-    pc, lc = marginal_covariances(cp.problem, s.values, poses=np.arange(2 * T + 2),
-                                  points=np.arange(cp.problem.num_points))
-    log(f"joint C-SAM: chi2 {float(s.initial_cost):.1f} -> {float(s.cost):.1f} in "
-        f"{int(s.iterations)} iterations; first call {t_first.s:.2f} s (compile + run), "
-        f"compiled call {t_run.s:.3f} s")
+        s2 = solve(cp.problem, cp.init)
+        s2.cost.block_until_ready()
 
+    mean = lambda k: float(np.mean([r[k] for r in rows]))  # noqa: E731
+    d = rows[0]["dof"]
+    lo1, hi1 = chi2_per_dof_bounds(d, 1)
+    lo, hi = chi2_per_dof_bounds(d, len(rows))
+    kinds = {k: dict(chi2=sum(r["chi2_by_kind"][k][0] for r in rows), residuals=sum(r["chi2_by_kind"][k][1] for r in rows))
+             for k in KINDS}
+    for k in kinds.values():
+        k["chi2_per_residual"] = k["chi2"] / max(k["residuals"], 1)
     poses = np.asarray(s.values.poses)
+    aP, aQ = cp.anchors
     anchor_q = poses[aQ]
     xq_world = np.asarray(compose(anchor_q[None], poses[T:2 * T]))
     truth = np.asarray(data.truth_world)
     lm_truth = np.asarray(layout.landmarks)
     anchor_err = np.asarray(anchor_q) - np.asarray(data.start_Q)
-    metrics = {
-        "pose_rmse_P_alone": _rmse(alone[0][1].values.poses, data.truth_local[0]),
-        "pose_rmse_Q_alone": _rmse(alone[1][1].values.poses, data.truth_local[1]),
-        "pose_rmse_P_joint": _rmse(poses[:T], truth[0]),
-        "pose_rmse_Q_joint": _rmse(xq_world, truth[1]),
+    pc, lc = marginal_covariances(cp.problem, s.values, poses=np.arange(2 * T + 2), points=np.arange(cp.problem.num_points))
+    metrics = {k: mean(k) for k in ("pose_rmse_P_alone", "pose_rmse_P_joint", "pose_rmse_Q_alone", "pose_rmse_Q_joint",
+                                    "rpe10_P_alone", "rpe10_P_joint", "rpe10_Q_alone", "rpe10_Q_joint",
+                                    "chi2_per_dof", "chi2_per_dof_P_alone", "chi2_per_dof_Q_alone")}
+    metrics.update({
+        "pose_rmse_note": "each vehicle in its own frame, best-fit SE(2) alignment to truth, mean over seeds",
+        "chi2_per_dof_bounds": [lo, hi], "chi2_per_dof_bounds_one_seed": [lo1, hi1],
+        "chi2_per_dof_inside_bounds": bool(lo <= mean("chi2_per_dof") <= hi),
+        "joint_better_P": sum(r["pose_rmse_P_joint"] < r["pose_rmse_P_alone"] for r in rows),
+        "joint_better_Q": sum(r["pose_rmse_Q_joint"] < r["pose_rmse_Q_alone"] for r in rows),
+        "chi2_by_kind": kinds, "per_seed": [{k: v for k, v in r.items() if k != "chi2_by_kind"} for r in rows],
+        "seeds": seeds, "num_seeds": len(seeds), "slip": not args.no_slip, "slip_vehicle": "none" if args.no_slip else "P",
         "landmark_rmse_joint": _rmse(s.values.points, lm_truth[cp.landmark_ids]),
         "landmark_rmse_P_alone": _rmse(alone[0][1].values.points, lm_truth[alone[0][0].landmark_ids]),
-        "final_chi2": float(s.cost),
-        "initial_chi2": float(s.initial_cost),
-        "dof": int(dof(cp.problem)),
-        "iterations": int(s.iterations),
-        "converged": bool(s.converged),
+        "final_chi2": float(s.cost), "initial_chi2": float(s.initial_cost), "dof": d,
+        "iterations": int(s.iterations), "converged": bool(s.converged),
         "anchor_error_xy": float(np.hypot(anchor_err[0], anchor_err[1])),
         "anchor_error_psi": float(abs((anchor_err[2] + np.pi) % (2 * np.pi) - np.pi)),
         "anchor_sigma": np.sqrt(np.diag(np.asarray(pc[aQ]))).tolist(),
-        "num_rendezvous": int(layout.rdv_time.size),
-        "compile_plus_first_solve_s": t_first.s,
-        "solve_s": t_run.s,
-        "num_poses": 2 * T,
-        "num_landmarks": int(cp.problem.num_points),
-        "seed": args.seed,
-    }
+        "num_rendezvous": int(layout.rdv_time.size), "all_seeds_s": t_all.s, "solve_s": t_run.s,
+        "num_poses": 2 * T, "num_landmarks": int(cp.problem.num_points), "seed": args.seed,
+    })
 
-    # Q's truth in its own frame; its alone map in its own frame (paper Fig. 8)
+    state = {0: "bad slip late in the run" if not args.no_slip else "no slip", 1: "a calm run"}
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.6))
     for v, (name, ax) in enumerate(zip("PQ", axes[:2])):
         cpv, sv = alone[v]
-        pcv, lcv = alone_cov[v]
+        pcv, lcv = marginal_covariances(cpv.problem, sv.values, poses=np.arange(T), points=np.arange(cpv.problem.num_points))
         lm_local = np.asarray(transform_point(inverse(data.truth_world[v][0]), lm_truth[cpv.landmark_ids]))
         plot_map(ax, [sv.values.poses], sv.values.points, lcv, [pcv],
                  truth_trajectories=[data.truth_local[v]], truth_landmarks=lm_local,
                  labels=[f"{name} alone"], colors=["tab:blue" if v == 0 else "tab:red"],
-                 title=f"{name}'s own map, {name}'s frame (paper Fig. {7 + v}); "
-                       f"RMSE {metrics[f'pose_rmse_{name}_alone']:.3f} m")
+                 title=f"UGV-{name}'s own map, {name}'s frame (paper Fig. {7 + v}: {state[v]});\n"
+                       f"seed {args.seed}, aligned RMSE {rows[0][f'pose_rmse_{name}_alone']:.3f} m")
     plot_map(axes[2], [poses[:T], xq_world], s.values.points, lc,
              [np.asarray(pc[:T]), None], truth_trajectories=[truth[0], truth[1]],
              truth_landmarks=lm_truth, labels=["P (joint)", "Q (joint, via anchor)"],
-             title=f"Joint C-SAM map, P's frame (paper Fig. 5); landmark RMSE "
+             title=f"Joint map after C-SAM, reference UGV-P (paper Fig. 5);\nlandmark RMSE "
                    f"{metrics['landmark_rmse_joint']:.3f} m")
     for t in layout.rdv_time:
         axes[2].plot([poses[t, 0], xq_world[t, 0]], [poses[t, 1], xq_world[t, 1]], "g-", lw=0.8)
@@ -130,25 +169,31 @@ def run(args) -> int:
 
     fig, ax = plt.subplots(figsize=(8, 3.5))
     tt = np.arange(T) * sc.dt
-    for v, name, xs in ((0, "P", poses[:T]), (1, "Q", xq_world)):
-        ax.plot(tt, np.hypot(*(xs[:, :2] - truth[v][:, :2]).T), label=f"{name} joint")
-    ax.plot(tt, np.hypot(*(np.asarray(alone[1][1].values.poses)[:, :2] - np.asarray(data.truth_local[1])[:, :2]).T),
-            "--", label="Q alone (own frame)")
+    for v, name in enumerate("PQ"):
+        tl = np.asarray(data.truth_local[v])
+        for lab, xs, ls in (("alone", np.asarray(alone[v][1].values.poses), "--"), ("joint", poses[v * T:(v + 1) * T], "-")):
+            R, tr = align_se2(xs[:, :2], tl[:, :2])
+            e = np.hypot(*(xs[:, :2] @ np.asarray(R).T + np.asarray(tr) - tl[:, :2]).T)
+            ax.plot(tt, e, ls, color="tab:blue" if v == 0 else "tab:red", label=f"{name} {lab}")
     if sc.slip_vehicle >= 0:
         ax.axvspan(sc.slip_window[0] * T * sc.dt, sc.slip_window[1] * T * sc.dt, color="orange", alpha=0.2,
-                   label="bad slip")
+                   label="bad slip (P)")
     ax.set_xlabel("time [s]")
-    ax.set_ylabel("position error [m]")
+    ax.set_ylabel("position error [m], own frame, aligned")
+    ax.set_title(f"seed {args.seed}")
     ax.legend(fontsize=8)
     ax.grid(True, lw=0.3)
     save_figure(fig, out / "pose_errors.png")
     plt.close(fig)
 
     write_json(out / "metrics.json", metrics)
-    log(f"wrote {out / 'maps.png'}, {out / 'pose_errors.png'}, {out / 'metrics.json'}")
-    for k in ("pose_rmse_P_alone", "pose_rmse_Q_alone", "pose_rmse_P_joint", "pose_rmse_Q_joint",
-              "landmark_rmse_joint", "final_chi2", "dof"):
+    log(f"wrote {out / 'maps.png'}, {out / 'pose_errors.png'}, {out / 'metrics.json'} ({t_all.s:.1f} s for {len(seeds)} seeds)")
+    for k in ("pose_rmse_P_alone", "pose_rmse_P_joint", "pose_rmse_Q_alone", "pose_rmse_Q_joint",
+              "rpe10_Q_alone", "rpe10_Q_joint", "chi2_per_dof"):
         log(f"  {k} = {metrics[k]:.4g}")
+    log(f"  chi2_per_dof_bounds (95%, {len(seeds)} seeds) = [{lo:.4f}, {hi:.4f}]")
+    for k, v in kinds.items():
+        log(f"  chi2 {k}: {v['chi2']:.1f} over {v['residuals']} residuals ({v['chi2_per_residual']:.3f})")
     return 0
 
 

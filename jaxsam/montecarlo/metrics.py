@@ -24,7 +24,8 @@ from ..geometry import between, wrap_angle
 from .chi2 import anees_bounds
 
 __all__ = ["pose_error", "pose_nees", "point_nees", "ate", "rpe", "anees", "fraction_inside",
-           "consistency_summary"]
+           "consistency_summary", "align_se2", "aligned_rmse", "relative_error", "chi2_by_group",
+           "chi2_per_dof_bounds"]
 
 
 def pose_error(truth, est):
@@ -126,3 +127,53 @@ def consistency_summary(nees_pose, nees_landmarks=None, level: float = 0.95) -> 
                    anees_landmarks_final=float(al[-1]),
                    fraction_landmark_steps_inside=fraction_inside(per, l_lo, l_hi))
     return out
+
+
+def align_se2(est_xy, truth_xy):
+    """Best-fit rigid SE(2) alignment (least squares, no scale: 2-D Kabsch/Umeyama) of
+    positions ``est_xy`` ``(T, 2)`` onto ``truth_xy``: ``(R (2, 2), t (2,))`` with
+    ``R est + t ~ truth``."""
+    a, b = jnp.asarray(est_xy), jnp.asarray(truth_xy)
+    ma, mb = a.mean(0), b.mean(0)
+    A, B = a - ma, b - mb
+    # rotation angle maximising sum b . R a (closed form in 2-D)
+    s = jnp.sum(A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0])
+    c = jnp.sum(A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1])
+    th = jnp.arctan2(s, c)
+    R = jnp.array([[jnp.cos(th), -jnp.sin(th)], [jnp.sin(th), jnp.cos(th)]])
+    return R, mb - R @ ma
+
+
+def aligned_rmse(est, truth):
+    """Position RMSE (m) of ``est`` ``(T, >=2)`` after :func:`align_se2` onto ``truth``: the
+    same alignment for every estimate, so estimates in different frames compare fairly."""
+    R, t = align_se2(est[:, :2], truth[:, :2])
+    d = (est[:, :2] @ R.T + t) - truth[:, :2]
+    return jnp.sqrt(jnp.mean(jnp.sum(d * d, -1)))
+
+
+def relative_error(truth, est, lag: int = 10):
+    """Relative pose error over ``lag`` steps: RMS translation (m) of
+    ``(truth_i^-1 truth_{i+lag})^-1 (est_i^-1 est_{i+lag})`` over all ``i`` (frame-free)."""
+    dt = between(truth[:-lag], truth[lag:])
+    de = between(est[:-lag], est[lag:])
+    e = between(dt, de)
+    return jnp.sqrt(jnp.mean(jnp.sum(e[:, :2] ** 2, -1)))
+
+
+def chi2_by_group(problem, values, names=None) -> dict:
+    """Per factor group: ``{name: (chi2, active residual scalars)}`` at ``values`` (numpy)."""
+    out = {}
+    for i, g in enumerate(problem.groups):
+        r = np.asarray(g.whitened(values.poses, values.points))
+        n = int(np.sum(np.asarray(g.weight) > 0) * g.dim)
+        name = names[i] if names is not None else f"{i}_{g.kind}"
+        out[name] = (float(np.sum(r * r)), n)
+    return out
+
+
+def chi2_per_dof_bounds(dof: int, num_problems: int = 1, level: float = 0.95):
+    """Two-sided ``level`` band of ``chi2 / dof`` (mean over ``num_problems`` independent
+    problems of ``dof`` degrees of freedom each)."""
+    lo, hi = anees_bounds(int(num_problems), int(dof), level)
+    return lo / dof, hi / dof

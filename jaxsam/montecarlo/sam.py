@@ -27,14 +27,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import compose, rotation, transform_point
+from ..geometry import compose, rotation, transform_point, wrap_angle
 from ..horizontal import factors as F
 from ..horizontal.linear import DenseCholesky
 from ..horizontal.problem import Problem, Values, make_problem
 from ..horizontal.solver import LevenbergMarquardt, _marginals, _solve
 
 __all__ = ["sam_problem", "mask_to_epoch", "dead_reckoning_init", "sam_at_epochs", "SamEstimate",
-           "default_linear_solver", "epoch_grid"]
+           "default_linear_solver", "epoch_grid", "sam_every_epoch", "sam_every_epoch_trial", "SamFilterEstimate"]
 
 
 def _between_cov(z, Sig):
@@ -172,3 +172,218 @@ def sam_at_epochs(layout, trial, epochs, solver=None, keep_poses: bool = False,
     if epoch_batch is None:
         return jax.vmap(one)(ep)
     return jax.lax.map(one, ep, batch_size=int(epoch_batch))
+
+
+# --- SAM at every epoch: incremental, warm-started, periodic relinearisation ---------------
+#
+# The filtering marginal of pose t given the data up to t, for every epoch t = 1..K-1, in one
+# ``lax.scan`` over the epochs (vmap-able across runs). Variables are kept as corrections
+# ``delta`` about a linearisation point ``theta_lin``; the carry holds the Gaussian of
+# ``(delta_t, delta_L)`` (pose t and all landmarks) after eliminating poses 0..t-1 in time
+# order, as information ``Lam`` and gradient ``eta`` (cost ``eta^T d + d^T Lam d / 2``).
+#
+# Every epoch t (exact for the linearisation point):
+#   1. pose t enters at ``theta_hat_{t-1} (+) z_{t-1}`` (the previous optimum composed with
+#      the increment), each landmark first seen at t at its first sighting;
+#   2. the motion factor t-1 -> t and the observations of epoch t are linearised at
+#      ``theta_lin`` and added to the Gaussian of ``(delta_{t-1}, delta_t, delta_L)``;
+#   3. ``delta_{t-1}`` is eliminated (Schur complement, ``O(M^2)``), and the Gaussian's mean
+#      and inverse give pose t, the landmarks and their marginal covariances.
+# Every ``relinearize_every``-th epoch (and the last), SAM is relinearised: ``gn_steps``
+# Gauss-Newton steps on the whole masked problem of the data up to t, warm-started from the
+# current estimate, each one structured solve (``ChainSchur``: block-tridiagonal pose chain +
+# landmark Schur complement, ``O(K M^2)``); the last step's factorisation gives the step and
+# the marginal covariance of ``(pose t, L)`` together, which restarts the Gaussian at the new
+# linearisation point. ``relinearize_every=1`` is full SAM at every epoch (each epoch a few
+# warm-started GN steps); larger values are iSAM's periodic batch relinearisation (Kaess et
+# al. 2008) with exact incremental updates in between.
+
+
+def _take(group, idx):
+    """The factors ``idx`` of ``group`` (``idx`` may be traced)."""
+    sel = lambda a: jnp.asarray(a)[idx]  # noqa: E731
+    return eqx.tree_at(lambda g: (g.indices, g.measurement, g.sqrt_info, g.weight), group,
+                       (tuple(sel(i) for i in group.indices), sel(group.measurement), sel(group.sqrt_info),
+                        sel(group.weight)))
+
+
+def _add_delta(poses, d):
+    p = poses + d
+    return p.at[..., 2].set(wrap_angle(p[..., 2]))
+
+
+def _chain_step_and_cov(ls, problem, values, cols):
+    """One structured factorisation at ``values``: GN step ``-H^-1 g`` and ``H^-1[:, cols]``.
+
+    The only place that reaches into the structured solver's internals (one factorisation
+    with the gradient and the covariance columns as right-hand sides)."""
+    from ..horizontal.linear import linearize
+    system = ls.build(problem, linearize(problem, values))
+    free = problem.free_mask()
+    n, k = free.shape[0], cols.shape[0]
+    E = jnp.zeros((n, k)).at[cols, jnp.arange(k)].set(1.0) * free[:, None]
+    X = ls._solve_matrix(system, jnp.concatenate([(system.g * free)[:, None], E], 1))
+    return -X[:, 0] * free, X[:, 1:] * free[:, None] * free[cols][None, :]
+
+
+class SamFilterEstimate(NamedTuple):
+    """SAM at every epoch ``t = 1..K-1`` (leading axis ``K-1``).
+
+    Attributes:
+        pose: ``(K-1, 3)`` pose t given the data up to t; pose_cov: ``(K-1, 3, 3)``;
+        landmarks: ``(K-1, M, 2)``; landmark_cov: ``(K-1, M, 2, 2)`` (unit for landmarks not
+        yet seen); relinearized: ``(K-1,)`` bool; poses: ``(K, 3)`` the smoothed trajectory
+        after the last epoch.
+    """
+
+    pose: jax.Array
+    pose_cov: jax.Array
+    landmarks: jax.Array
+    landmark_cov: jax.Array
+    relinearized: jax.Array
+    poses: jax.Array
+
+
+def sam_every_epoch(layout, trial, linear_solver, *, relinearize_every: int = 1,
+                    gn_steps: int = 2) -> SamFilterEstimate:
+    """SAM with the data up to ``t`` at every epoch ``t`` (see the comment block above).
+
+    ``linear_solver``: :class:`jaxsam.horizontal.structured.ChainSchur` of the masked problem
+    (:func:`default_linear_solver` ``(layout, "chain")``, built outside ``jit``). Jit- and
+    vmap-able over ``trial``; static shapes, one ``lax.scan`` over the epochs.
+    """
+    if relinearize_every < 1 or gn_steps < 1:
+        raise ValueError(f"sam_every_epoch: relinearize_every and gn_steps must be >= 1, "
+                         f"got {relinearize_every}, {gn_steps}")
+    problem, init = sam_problem(layout, trial)
+    ls = linear_solver
+    K, M = layout.num_epochs, layout.num_landmarks
+    nb = 3 + 2 * M
+    g_motion, g_obs = problem.groups[0], problem.groups[1]
+    first_row = np.zeros(M, np.int64)
+    ids, rows = np.unique(np.asarray(layout.obs_landmark), return_index=True)
+    first_row[ids] = rows
+    first_row = jnp.asarray(first_row)
+    first_seen = jnp.asarray(layout.first_seen)
+    slot_obs = jnp.asarray(layout.slot_obs)
+    slot_mask = jnp.asarray(layout.slot_mask, dtype=jnp.float64)
+    obs_lm = jnp.asarray(layout.obs_landmark)
+    lm_cols = 3 * K + jnp.arange(2 * M)
+
+    def cheap(t, lin, Lam, eta, d_prev, d_lm):
+        """Steps 1-3: the new data of epoch t, exact at the linearisation point."""
+        poses, pts = lin
+        x_prev = _add_delta(poses[t - 1], d_prev)
+        xt = compose(x_prev, trial.increments[t - 1])
+        poses = poses.at[t].set(xt)
+        new = first_seen == t
+        seen = transform_point(xt[None], trial.obs_z[first_row])
+        pts = jnp.where(new[:, None], seen, pts)
+        nm = jnp.repeat(new, 2).astype(jnp.float64)
+        keep = jnp.concatenate([jnp.ones(3), 1.0 - nm])
+        Lam = Lam * keep[:, None] * keep[None, :]
+        eta = eta * keep
+        d_lm = d_lm * (1.0 - nm)
+        # local system on (d_{t-1} [0:3], d_t [3:6], d_L [6:])
+        n = 6 + 2 * M
+        ridx = jnp.concatenate([jnp.arange(3), 6 + jnp.arange(2 * M)])
+        H = jnp.zeros((n, n)).at[ridx[:, None], ridx[None, :]].add(Lam)
+        g = jnp.zeros(n).at[ridx].add(eta)
+        r, (Ja, Jb) = _take(g_motion, jnp.reshape(t - 1, (1,))).linearize(poses, pts)
+        Ja = Ja * jnp.where(t == 1, 0.0, 1.0)    # pose 0 is fixed
+        Jm = jnp.concatenate([Ja[0], Jb[0]], 1)  # (3, 6)
+        H = H.at[:6, :6].add(Jm.T @ Jm)
+        g = g.at[:6].add(Jm.T @ r[0])
+        ro, (Jx, Jl) = _take(g_obs, slot_obs[t]).linearize(poses, pts)
+        w = slot_mask[t][:, None, None]
+        Jx, Jl, ro = Jx * w, Jl * w, ro * w[:, :, 0]
+        c = 6 + 2 * obs_lm[slot_obs[t]][:, None] + jnp.arange(2)[None, :]   # (V, 2)
+        H = H.at[3:6, 3:6].add(jnp.einsum("vdi,vdj->ij", Jx, Jx))
+        xl = jnp.einsum("vdi,vdj->vij", Jx, Jl)                             # (V, 3, 2)
+        H = H.at[3 + jnp.arange(3)[None, :, None], c[:, None, :]].add(xl)
+        H = H.at[c[:, :, None], 3 + jnp.arange(3)[None, None, :]].add(jnp.swapaxes(xl, 1, 2))
+        H = H.at[c[:, :, None], c[:, None, :]].add(jnp.einsum("vdi,vdj->vij", Jl, Jl))
+        g = g.at[3:6].add(jnp.einsum("vdi,vd->i", Jx, ro))
+        g = g.at[c].add(jnp.einsum("vdi,vd->vi", Jl, ro))
+        # eliminate d_{t-1}
+        Haa = H[:3, :3] + jnp.where(t == 1, 1.0, 0.0) * jnp.eye(3)
+        Har, Hrr, ga, gr = H[:3, 3:], H[3:, 3:], g[:3], g[3:]
+        Kc = jnp.linalg.solve(Haa, jnp.concatenate([Har, ga[:, None]], 1))
+        Lam_new = Hrr - Har.T @ Kc[:, :-1]
+        eta_new = gr - Har.T @ Kc[:, -1]
+        Lam_new = 0.5 * (Lam_new + Lam_new.T)
+        cf = jax.scipy.linalg.cho_factor(Lam_new, lower=True)
+        d = -jax.scipy.linalg.cho_solve(cf, eta_new)
+        cov = jax.scipy.linalg.cho_solve(cf, jnp.eye(nb))
+        return (poses, pts), Lam_new, eta_new, d[:3], d[3:], cov
+
+    def relin(t, lin, d_t, d_lm):
+        """Gauss-Newton on the masked problem of the data up to t, from the current estimate."""
+        poses, pts = lin
+        v = Values(poses.at[t].set(_add_delta(poses[t], d_t)), pts + d_lm.reshape(M, 2))
+        p = mask_to_epoch(problem, layout, t)
+        cols = jnp.concatenate([3 * t + jnp.arange(3), lm_cols])
+
+        def gn(_, v):
+            step, _ = _chain_step_and_cov(ls, p, v, cols[:0])
+            return Values(_add_delta(v.poses, step[:3 * K].reshape(K, 3)), v.points + step[3 * K:].reshape(M, 2))
+
+        v = jax.lax.fori_loop(0, gn_steps - 1, gn, v)
+        step, C = _chain_step_and_cov(ls, p, v, cols)
+        cov = C[cols]
+        cov = 0.5 * (cov + cov.T)
+        Lam = jnp.linalg.inv(cov)
+        Lam = 0.5 * (Lam + Lam.T)
+        d = step[cols]
+        eta = -Lam @ d
+        return (v.poses, v.points), Lam, eta, d[:3], d[3:], cov, step
+
+    def body(carry, t):
+        lin, Lam, eta, d_prev, d_lm, _ = carry
+        lin, Lam, eta, d_t, d_lm, cov = cheap(t, lin, Lam, eta, d_prev, d_lm)
+        do = (t % relinearize_every == 0) | (t == K - 1)
+        zero_step = jnp.zeros(3 * K + 2 * M)
+
+        def yes(_):
+            return relin(t, lin, d_t, d_lm)
+
+        def no(_):
+            return lin, Lam, eta, d_t, d_lm, cov, zero_step
+
+        lin, Lam, eta, d_t, d_lm, cov, step = jax.lax.cond(do, yes, no, None)
+        pose = _add_delta(lin[0][t], d_t)
+        pts = lin[1] + d_lm.reshape(M, 2)
+        lc = cov[3:, 3:].reshape(M, 2, M, 2)[jnp.arange(M), :, jnp.arange(M), :]
+        out = (pose, cov[:3, :3], pts, lc, do)
+        return (lin, Lam, eta, d_t, d_lm, step), out
+
+    Lam0 = jnp.eye(nb)
+    carry0 = ((init.poses, init.points), Lam0, jnp.zeros(nb), jnp.zeros(3), jnp.zeros(2 * M),
+              jnp.zeros(3 * K + 2 * M))
+    (lin, _, _, _, _, step), (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
+    smoothed = _add_delta(lin[0], step[:3 * K].reshape(K, 3))
+    return SamFilterEstimate(pose, pc, pts, lc, do, smoothed)
+
+
+def sam_every_epoch_trial(layout, trial, linear_solver, *, relinearize_every: int = 1,
+                          gn_steps: int = 2) -> dict:
+    """Per-epoch metrics of :func:`sam_every_epoch` (the entries of the filters' trial
+    functions, at every epoch ``1..K-1``), plus ``ate_smoothed`` and RPE of the final
+    smoothed trajectory."""
+    from .metrics import ate, point_nees, pose_error, pose_nees, rpe
+    r = sam_every_epoch(layout, trial, linear_solver, relinearize_every=relinearize_every, gn_steps=gn_steps)
+    K = layout.num_epochs
+    ep = jnp.arange(1, K)
+    xt = trial.truth[1:]
+    valid = jnp.asarray(layout.first_seen)[None, :] <= ep[:, None]
+    e = pose_error(xt, r.pose)
+    tr, rr = rpe(trial.truth, r.poses)
+    return dict(nees_pose=pose_nees(xt, r.pose, r.pose_cov),
+                nees_landmarks=point_nees(jnp.broadcast_to(layout.landmarks, r.landmarks.shape), r.landmarks,
+                                          r.landmark_cov, valid),
+                pos_err2=jnp.sum(e[:, :2] ** 2, -1), heading_err=e[:, 2],
+                sigma_heading=jnp.sqrt(r.pose_cov[:, 2, 2]),
+                ate=jnp.sqrt(jnp.mean(jnp.sum(e[:, :2] ** 2, -1))),
+                ate_smoothed=ate(trial.truth[1:], r.poses[1:]), rpe_trans=tr, rpe_rot=rr,
+                iterations=jnp.full((), gn_steps), status=jnp.zeros((), jnp.int32),
+                relinearized=r.relinearized)

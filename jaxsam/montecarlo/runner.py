@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult", "configure_cpu"]
+__all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult", "configure_cpu", "init_distributed"]
 
 
 def run_keys(base_key, seeds):
@@ -93,6 +93,29 @@ def configure_cpu(num_devices: int | None = None, single_thread: bool = True) ->
         add += ["--xla_cpu_multi_thread_eigen=false", "intra_op_parallelism_threads=1"]
     os.environ["XLA_FLAGS"] = " ".join([flags] + add).strip()
     return f"configure_cpu: XLA_FLAGS={os.environ['XLA_FLAGS']!r}"
+
+
+def init_distributed(coordinator: str | None, num_processes: int = 1, process_id: int = 0) -> str:
+    """Join a multi-process Monte Carlo: ``jax.distributed.initialize`` (call before anything
+    else starts JAX's backend, after :func:`configure_cpu`).
+
+    ``coordinator``: ``HOST:PORT`` of process 0 (every process passes the same address);
+    ``None`` or ``num_processes == 1``: nothing to do. On CPU the processes exchange results
+    through JAX's CPU collectives (gloo, JAX's default), so
+    :func:`monte_carlo`'s ``process_allgather`` works across hosts, or across processes of
+    one host (``127.0.0.1:PORT``). Returns a line for the log.
+    """
+    if coordinator is None or int(num_processes) <= 1:
+        return "single process"
+    if not 0 <= int(process_id) < int(num_processes):
+        raise ValueError(f"init_distributed: process_id {process_id} not in 0..{int(num_processes) - 1}")
+    if ":" not in coordinator:
+        raise ValueError(f"init_distributed: coordinator must be HOST:PORT, got {coordinator!r}")
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(coordinator_address=coordinator, num_processes=int(num_processes),
+                               process_id=int(process_id))
+    return (f"jax.distributed: process {jax.process_index()} of {jax.process_count()} "
+            f"(coordinator {coordinator})")
 
 
 _COMPILED: dict = {}

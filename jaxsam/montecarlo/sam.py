@@ -34,7 +34,8 @@ from ..horizontal.problem import Problem, Values, make_problem
 from ..horizontal.solver import LevenbergMarquardt, _marginals, _solve
 
 __all__ = ["sam_problem", "mask_to_epoch", "dead_reckoning_init", "sam_at_epochs", "SamEstimate",
-           "default_linear_solver", "epoch_grid", "sam_every_epoch", "sam_every_epoch_trial", "SamFilterEstimate"]
+           "default_linear_solver", "epoch_grid", "sam_every_epoch", "sam_every_epoch_trial", "SamFilterEstimate",
+           "make_sam_every_epoch_fn"]
 
 
 def _between_cov(z, Sig):
@@ -270,57 +271,63 @@ def sam_every_epoch(layout, trial, linear_solver, *, relinearize_every: int = 1,
     obs_lm = jnp.asarray(layout.obs_landmark)
     lm_cols = 3 * K + jnp.arange(2 * M)
 
-    def cheap(t, lin, Lam, eta, d_prev, d_lm):
-        """Steps 1-3: the new data of epoch t, exact at the linearisation point."""
-        poses, pts = lin
-        x_prev = _add_delta(poses[t - 1], d_prev)
-        xt = compose(x_prev, trial.increments[t - 1])
-        poses = poses.at[t].set(xt)
-        new = first_seen == t
-        seen = transform_point(xt[None], trial.obs_z[first_row])
-        pts = jnp.where(new[:, None], seen, pts)
-        nm = jnp.repeat(new, 2).astype(jnp.float64)
-        keep = jnp.concatenate([jnp.ones(3), 1.0 - nm])
-        Lam = Lam * keep[:, None] * keep[None, :]
-        eta = eta * keep
-        d_lm = d_lm * (1.0 - nm)
-        # local system on (d_{t-1} [0:3], d_t [3:6], d_L [6:])
-        n = 6 + 2 * M
-        ridx = jnp.concatenate([jnp.arange(3), 6 + jnp.arange(2 * M)])
-        H = jnp.zeros((n, n)).at[ridx[:, None], ridx[None, :]].add(Lam)
-        g = jnp.zeros(n).at[ridx].add(eta)
-        r, (Ja, Jb) = _take(g_motion, jnp.reshape(t - 1, (1,))).linearize(poses, pts)
-        Ja = Ja * jnp.where(t == 1, 0.0, 1.0)    # pose 0 is fixed
-        Jm = jnp.concatenate([Ja[0], Jb[0]], 1)  # (3, 6)
-        H = H.at[:6, :6].add(Jm.T @ Jm)
-        g = g.at[:6].add(Jm.T @ r[0])
-        ro, (Jx, Jl) = _take(g_obs, slot_obs[t]).linearize(poses, pts)
-        w = slot_mask[t][:, None, None]
-        Jx, Jl, ro = Jx * w, Jl * w, ro * w[:, :, 0]
-        c = 6 + 2 * obs_lm[slot_obs[t]][:, None] + jnp.arange(2)[None, :]   # (V, 2)
-        H = H.at[3:6, 3:6].add(jnp.einsum("vdi,vdj->ij", Jx, Jx))
-        xl = jnp.einsum("vdi,vdj->vij", Jx, Jl)                             # (V, 3, 2)
-        H = H.at[3 + jnp.arange(3)[None, :, None], c[:, None, :]].add(xl)
-        H = H.at[c[:, :, None], 3 + jnp.arange(3)[None, None, :]].add(jnp.swapaxes(xl, 1, 2))
-        H = H.at[c[:, :, None], c[:, None, :]].add(jnp.einsum("vdi,vdj->vij", Jl, Jl))
-        g = g.at[3:6].add(jnp.einsum("vdi,vd->i", Jx, ro))
-        g = g.at[c].add(jnp.einsum("vdi,vd->vi", Jl, ro))
-        # eliminate d_{t-1}
-        Haa = H[:3, :3] + jnp.where(t == 1, 1.0, 0.0) * jnp.eye(3)
-        Har, Hrr, ga, gr = H[:3, 3:], H[3:, 3:], g[:3], g[3:]
-        Kc = jnp.linalg.solve(Haa, jnp.concatenate([Har, ga[:, None]], 1))
-        Lam_new = Hrr - Har.T @ Kc[:, :-1]
-        eta_new = gr - Har.T @ Kc[:, -1]
-        Lam_new = 0.5 * (Lam_new + Lam_new.T)
-        cf = jax.scipy.linalg.cho_factor(Lam_new, lower=True)
-        d = -jax.scipy.linalg.cho_solve(cf, eta_new)
-        cov = jax.scipy.linalg.cho_solve(cf, jnp.eye(nb))
-        return (poses, pts), Lam_new, eta_new, d[:3], d[3:], cov
+    slot_first = jnp.asarray(layout.slot_first, dtype=jnp.float64)
+    eye2 = jnp.eye(2)
 
-    def relin(t, lin, d_t, d_lm):
+    def cheap(t, lin, P, mu):
+        """Steps 1-3 for epoch t in covariance form (exact at the linearisation point):
+        ``(delta_{t-1}, delta_L) ~ N(mu, P)`` becomes ``(delta_t, delta_L)``."""
+        poses, pts = lin
+        # 1-2a. motion t-1 -> t: r + Ja d_{t-1} + Jb d_t = n  =>  d_t = A d_{t-1} + c + noise
+        xt = compose(_add_delta(poses[t - 1], mu[:3]), trial.increments[t - 1])
+        poses = poses.at[t].set(xt)
+        r, (Ja, Jb) = _take(g_motion, jnp.reshape(t - 1, (1,))).linearize(poses, pts)
+        Jbi = jnp.linalg.inv(Jb[0])
+        A = -Jbi @ Ja[0]
+        Pt = A @ P[:3, :]
+        P = P.at[:3, :].set(Pt).at[:, :3].set(Pt.T).at[:3, :3].set(A @ P[:3, :3] @ A.T + Jbi @ Jbi.T)
+        mu = mu.at[:3].set(A @ mu[:3] - Jbi @ r[0])
+        # 2b. landmarks first seen at t: d_l = G d_t + c_l + noise from their first sighting
+        idx = slot_obs[t]
+        pts = jnp.where((first_seen == t)[:, None], transform_point(xt[None], trial.obs_z[first_row]), pts)
+        ro, (Jx, Jl) = _take(g_obs, idx).linearize(poses, pts)
+        f = slot_first[t] * slot_mask[t]                       # (V,) initialising slots
+        Jli = jnp.linalg.inv(Jl + (1.0 - f)[:, None, None] * eye2)
+        G = -Jli @ Jx * f[:, None, None]                        # (V, 2, 3)
+        c = 3 + 2 * obs_lm[idx][:, None] + jnp.arange(2)[None, :]   # (V, 2) rows in P
+        nmask = jnp.zeros(nb).at[c.reshape(-1)].max(jnp.repeat(f, 2))
+        S = jnp.zeros((nb, 3)).at[c.reshape(-1)].add(G.reshape(-1, 3))
+        keep = 1.0 - nmask
+        X = keep[:, None] * P + S @ P[:3, :]
+        N = jnp.zeros((nb, nb)).at[c[:, :, None], c[:, None, :]].add(
+            f[:, None, None] * jnp.einsum("vij,vkj->vik", Jli, Jli))
+        P = X * keep[None, :] + X[:, :3] @ S.T + N
+        mu = keep * mu + S @ mu[:3] + jnp.zeros(nb).at[c.reshape(-1)].add(
+            (-jnp.einsum("vij,vj->vi", Jli, ro) * f[:, None]).reshape(-1))
+        # 3. Kalman update with the other observations of epoch t (y = -r = J d + n)
+        u = slot_mask[t] * (1.0 - slot_first[t])
+        Jx, Jl, ro = Jx * u[:, None, None], Jl * u[:, None, None], ro * u[:, None]
+        HP = jnp.einsum("vdi,in->vdn", Jx, P[:3, :]) + jnp.einsum("vdj,vjn->vdn", Jl, P[c, :])  # (V, 2, nb)
+        V2 = 2 * idx.shape[0]
+        HP = HP.reshape(V2, nb)
+        cf = c.reshape(-1)
+        Jxf = Jx.reshape(V2, 3)
+        # S = H P H^T + I: H has a pose block (columns 0:3) and a landmark block per slot
+        HPH = HP[:, :3] @ Jxf.T + jnp.einsum("avj,vbj->avb", HP[:, cf].reshape(V2, -1, 2), Jl).reshape(V2, V2)
+        Sm = HPH + jnp.eye(V2)
+        Sm = 0.5 * (Sm + Sm.T)
+        innov = -ro.reshape(-1) - (jnp.einsum("vdi,i->vd", Jx, mu[:3]) + jnp.einsum("vdj,vj->vd", Jl, mu[c])).reshape(-1)
+        cs = jax.scipy.linalg.cho_factor(Sm, lower=True)
+        Kt = jax.scipy.linalg.cho_solve(cs, HP)                 # (V2, nb) = S^-1 H P
+        mu = mu + Kt.T @ innov
+        P = P - HP.T @ Kt
+        P = 0.5 * (P + P.T)
+        return (poses, pts), P, mu
+
+    def relin(t, lin, mu):
         """Gauss-Newton on the masked problem of the data up to t, from the current estimate."""
         poses, pts = lin
-        v = Values(poses.at[t].set(_add_delta(poses[t], d_t)), pts + d_lm.reshape(M, 2))
+        v = Values(poses.at[t].set(_add_delta(poses[t], mu[:3])), pts + mu[3:].reshape(M, 2))
         p = mask_to_epoch(problem, layout, t)
         cols = jnp.concatenate([3 * t + jnp.arange(3), lm_cols])
 
@@ -330,37 +337,23 @@ def sam_every_epoch(layout, trial, linear_solver, *, relinearize_every: int = 1,
 
         v = jax.lax.fori_loop(0, gn_steps - 1, gn, v)
         step, C = _chain_step_and_cov(ls, p, v, cols)
-        cov = C[cols]
-        cov = 0.5 * (cov + cov.T)
-        Lam = jnp.linalg.inv(cov)
-        Lam = 0.5 * (Lam + Lam.T)
-        d = step[cols]
-        eta = -Lam @ d
-        return (v.poses, v.points), Lam, eta, d[:3], d[3:], cov, step
+        P = C[cols]
+        return (v.poses, v.points), 0.5 * (P + P.T), step[cols], step
 
     def body(carry, t):
-        lin, Lam, eta, d_prev, d_lm, _ = carry
-        lin, Lam, eta, d_t, d_lm, cov = cheap(t, lin, Lam, eta, d_prev, d_lm)
+        lin, P, mu, _ = carry
+        lin, P, mu = cheap(t, lin, P, mu)
         do = (t % relinearize_every == 0) | (t == K - 1)
-        zero_step = jnp.zeros(3 * K + 2 * M)
+        lin, P, mu, step = jax.lax.cond(do, lambda _: relin(t, lin, mu),
+                                        lambda _: (lin, P, mu, jnp.zeros(3 * K + 2 * M)), None)
+        pose = _add_delta(lin[0][t], mu[:3])
+        pts = lin[1] + mu[3:].reshape(M, 2)
+        lc = P[3:, 3:].reshape(M, 2, M, 2)[jnp.arange(M), :, jnp.arange(M), :]
+        return (lin, P, mu, step), (pose, P[:3, :3], pts, lc, do)
 
-        def yes(_):
-            return relin(t, lin, d_t, d_lm)
-
-        def no(_):
-            return lin, Lam, eta, d_t, d_lm, cov, zero_step
-
-        lin, Lam, eta, d_t, d_lm, cov, step = jax.lax.cond(do, yes, no, None)
-        pose = _add_delta(lin[0][t], d_t)
-        pts = lin[1] + d_lm.reshape(M, 2)
-        lc = cov[3:, 3:].reshape(M, 2, M, 2)[jnp.arange(M), :, jnp.arange(M), :]
-        out = (pose, cov[:3, :3], pts, lc, do)
-        return (lin, Lam, eta, d_t, d_lm, step), out
-
-    Lam0 = jnp.eye(nb)
-    carry0 = ((init.poses, init.points), Lam0, jnp.zeros(nb), jnp.zeros(3), jnp.zeros(2 * M),
-              jnp.zeros(3 * K + 2 * M))
-    (lin, _, _, _, _, step), (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
+    P0 = jnp.zeros((nb, nb)).at[3:, 3:].set(jnp.eye(2 * M))   # pose 0 known; unseen landmarks: unit
+    carry0 = ((init.poses, init.points), P0, jnp.zeros(nb), jnp.zeros(3 * K + 2 * M))
+    (lin, _, _, step), (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
     smoothed = _add_delta(lin[0], step[:3 * K].reshape(K, 3))
     return SamFilterEstimate(pose, pc, pts, lc, do, smoothed)
 
@@ -387,3 +380,13 @@ def sam_every_epoch_trial(layout, trial, linear_solver, *, relinearize_every: in
                 ate_smoothed=ate(trial.truth[1:], r.poses[1:]), rpe_trans=tr, rpe_rot=rr,
                 iterations=jnp.full((), gn_steps), status=jnp.zeros((), jnp.int32),
                 relinearized=r.relinearized)
+
+
+def make_sam_every_epoch_fn(scenario, linear_solver=None, *, relinearize_every: int = 1, gn_steps: int = 2):
+    """``key -> metrics`` of :func:`sam_every_epoch_trial` on ``scenario`` (a
+    :class:`jaxsam.montecarlo.scenarios.SlamScenario`); the chain solver is built here when
+    not given (outside ``jit``)."""
+    layout = scenario.layout
+    ls = default_linear_solver(layout, "chain") if linear_solver is None else linear_solver
+    return lambda key: sam_every_epoch_trial(layout, scenario.simulate(key), ls,
+                                             relinearize_every=relinearize_every, gn_steps=gn_steps)

@@ -85,3 +85,66 @@ def test_csam_scenario_landmarks_in_vehicle_frame():
         r_l, b_l = range_bearing(tr.truth[sc.layout.obs_pose], jnp.asarray(lm_local))
         np.testing.assert_allclose(np.asarray(r_l), np.asarray(r_w), atol=1e-9)
         np.testing.assert_allclose(np.asarray(b_l), np.asarray(b_w), atol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def tiny_huang_sam():
+    from jaxsam.montecarlo.sam import default_linear_solver
+    from jaxsam.montecarlo.scenarios import make_scenario
+    sc = make_scenario("huang", max_epochs=24)
+    trial = jax.jit(sc.simulate)(jax.random.PRNGKey(2))
+    return sc.layout, trial, default_linear_solver(sc.layout, "chain")
+
+
+def test_sam_every_epoch_equals_batch_sam(tiny_huang_sam):
+    """Relinearised at every epoch with 3 GN steps, SAM at every epoch is the from-scratch
+    LM optimum of the data up to t, with its marginals (sam_at_epochs, dense Cholesky)."""
+    from jaxsam.montecarlo.sam import sam_at_epochs, sam_every_epoch
+    L, trial, ls = tiny_huang_sam
+    ep = np.arange(1, L.num_epochs)
+    ref = jax.jit(lambda t: sam_at_epochs(L, t, ep, epoch_batch=1))(trial)
+    r = jax.jit(lambda t: sam_every_epoch(L, t, ls, relinearize_every=1, gn_steps=3))(trial)
+    assert bool(np.all(r.relinearized))
+    np.testing.assert_allclose(r.pose, ref.pose, atol=1e-6)
+    np.testing.assert_allclose(r.pose_cov, ref.pose_cov, rtol=1e-4, atol=1e-10)
+    seen = (L.first_seen[None, :] <= ep[:, None])
+    np.testing.assert_allclose(np.where(seen[..., None], r.landmarks, 0), np.where(seen[..., None], ref.landmarks, 0),
+                               atol=1e-6)
+    np.testing.assert_allclose(np.where(seen[..., None, None], r.landmark_cov, 0),
+                               np.where(seen[..., None, None], ref.landmark_cov, 0), rtol=1e-4, atol=1e-10)
+
+
+def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam):
+    """Between relinearisations, epoch t's estimate and covariance are one Gauss-Newton step
+    of the whole problem up to t at the linearisation points (rebuilt here from the outputs:
+    pose s enters at pose_{s-1} (+) z_{s-1}, a landmark at its first sighting from there),
+    solved densely."""
+    from jaxsam.geometry import compose, transform_point
+    from jaxsam.horizontal.linear import DenseCholesky, linearize
+    from jaxsam.horizontal.problem import Values
+    from jaxsam.horizontal.solver import _marginals
+    from jaxsam.montecarlo.sam import mask_to_epoch, sam_every_epoch, sam_problem
+    L, trial, ls = tiny_huang_sam
+    K, M = L.num_epochs, L.num_landmarks
+    r = jax.jit(lambda t: sam_every_epoch(L, t, ls, relinearize_every=1000, gn_steps=1))(trial)
+    est = np.concatenate([np.asarray(L.x0)[None], np.asarray(r.pose)])
+    lin = np.concatenate([np.asarray(L.x0)[None], np.asarray(compose(jnp.asarray(est[:-1]), trial.increments))])
+    first = np.zeros(M, int)
+    ids, rows = np.unique(L.obs_landmark, return_index=True)
+    first[ids] = rows
+    pts = np.asarray(transform_point(jnp.asarray(lin[L.first_seen]), trial.obs_z[first]))
+    v = Values(jnp.asarray(lin), jnp.asarray(pts))
+    problem, _ = sam_problem(L, trial, init=v)
+    dc = DenseCholesky()
+    for t in (5, 13, K - 2):
+        p = mask_to_epoch(problem, L, t)
+        system = dc.build(p, linearize(p, v))
+        delta = np.asarray(dc.solve(p, system, 0.0))
+        x_t = lin[t] + delta[3 * t:3 * t + 3]
+        x_t[2] = (x_t[2] + np.pi) % (2 * np.pi) - np.pi
+        pc, lc = _marginals(p, v, jnp.array([t]), jnp.arange(M), dc)
+        np.testing.assert_allclose(r.pose[t - 1], x_t, atol=1e-9)
+        np.testing.assert_allclose(r.pose_cov[t - 1], pc[0], rtol=1e-7, atol=1e-13)
+        seen = L.first_seen <= t
+        np.testing.assert_allclose(r.landmarks[t - 1][seen], (pts + delta[3 * K:].reshape(M, 2))[seen], atol=1e-9)
+        np.testing.assert_allclose(r.landmark_cov[t - 1][seen], lc[seen], rtol=1e-7, atol=1e-13)

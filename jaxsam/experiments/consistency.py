@@ -2,11 +2,8 @@
 
 For ``--runs N`` seeded trials of a scenario (``bailey``: Tim Bailey's simulator set-up;
 ``huang``: Huang et al.'s circle; ``csam``: vehicle P of the two-vehicle C-SAM scenario),
-runs the EKF and the FEJ-EKF at every observation epoch and SAM (the solution with the
-data up to epoch ``k``, with marginals; masked factors, so one compile serves every ``k``)
-at every ``--sam-every``-th epoch (default: a grid of about ``--sam-steps`` = 40 epochs, the
-last epoch always included) on the first ``--sam-runs`` trials (default 50; the same
-trials: run ``s`` uses ``fold_in(key, s)``), and writes
+runs the EKF and the FEJ-EKF at every observation epoch and SAM with the data up to each
+epoch, and writes
 
 - ``nees_pose.png``: pose ANEES (3 dof) over time, with the two-sided 95% chi-square
   bounds for the number of runs of each estimator (the plot of Bailey et al. 2006 and
@@ -18,6 +15,20 @@ trials: run ``s`` uses ``fold_in(key, s)``), and writes
   bounds), ``ate`` (mean over runs of the RMS position error of the estimate at each
   evaluated epoch, m), ``runs_per_s`` (after compile) and extras (bounds, landmark ANEES,
   NIS, RPE, the filters' fractions at the SAM epochs, timings).
+
+SAM (``--sam-mode every``, the default) is evaluated at **every** epoch ``1..K-1`` of every
+run (:func:`jaxsam.montecarlo.sam.sam_every_epoch`): each epoch adds its data exactly at
+the linearisation point, and every ``--sam-relinearize`` epochs (1 = every epoch) SAM is
+relinearised with ``--sam-gn-steps`` Gauss-Newton steps on the structured solve, warm-started
+from the current estimate. ``--sam-mode grid`` is the older from-scratch LM solve at about
+``--sam-steps`` epochs (``--sam-every``).
+
+Several processes (hosts, or processes on one host): start the same command in each with
+``--coordinator HOST:PORT --num-processes N --process-id I`` (``I = 0..N-1``; the same
+``HOST:PORT``, that of process 0, everywhere). ``jax.distributed`` joins them; each process
+runs its contiguous share of the seeds and the shares are gathered (run ``s`` uses
+``fold_in(key, s)`` wherever it runs, so the metrics do not depend on the split); process 0
+writes the figures and ``metrics.json``.
 
 CPU: before JAX starts, :func:`jaxsam.montecarlo.runner.configure_cpu` sets ``--cpu-devices``
 host devices (default 1) without XLA's intra-op thread pool (``--xla-threads`` keeps it).
@@ -36,7 +47,12 @@ def add_arguments(parser):
     parser.add_argument("--scenario", choices=["bailey", "huang", "csam"], default="bailey")
     parser.add_argument("--runs", type=int, default=100, help="Monte Carlo runs of the filters (default 100)")
     parser.add_argument("--sam-runs", type=int, default=None,
-                        help="runs of SAM (default min(runs, 50)); 0 skips SAM")
+                        help="runs of SAM (default: --runs in mode every, min(runs, 50) in mode grid); 0 skips SAM")
+    parser.add_argument("--sam-mode", choices=["every", "grid"], default="every",
+                        help="every: SAM at every epoch, incremental (default); grid: from-scratch solves on a grid")
+    parser.add_argument("--sam-relinearize", type=int, default=16,
+                        help="mode every: relinearise (GN on the whole problem) every k-th epoch (1: every epoch)")
+    parser.add_argument("--sam-gn-steps", type=int, default=2, help="mode every: Gauss-Newton steps per relinearisation")
     parser.add_argument("--sam-steps", type=int, default=40,
                         help="about this many SAM epochs, every k-th on a grid (default 40)")
     parser.add_argument("--sam-every", type=int, default=0, help="SAM at every k-th epoch (overrides --sam-steps)")
@@ -51,6 +67,10 @@ def add_arguments(parser):
     parser.add_argument("--seed", type=int, default=0, help="base key seed")
     parser.add_argument("--out", default="jaxsam-consistency", help="output folder")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                        help="jax.distributed coordinator (process 0's address) for a run over several processes")
+    parser.add_argument("--num-processes", type=int, default=1, help="processes taking part (with --coordinator)")
+    parser.add_argument("--process-id", type=int, default=0, help="this process, 0..num-processes-1 (with --coordinator)")
 
 
 def _scenario(args):
@@ -83,8 +103,9 @@ def _common_metrics(res, s, rate, how) -> dict:
 
 
 def run(args) -> int:
-    from ..montecarlo.runner import configure_cpu
+    from ..montecarlo.runner import configure_cpu, init_distributed
     cpu_note = configure_cpu(args.cpu_devices, single_thread=not args.xla_threads)
+    dist_note = init_distributed(args.coordinator, args.num_processes, args.process_id)
 
     import jax
     import matplotlib
@@ -96,12 +117,13 @@ def run(args) -> int:
     from ..montecarlo.estimators import make_trial_fn
     from ..montecarlo.metrics import consistency_summary, fraction_inside
     from ..montecarlo.runner import monte_carlo
-    from ..montecarlo.sam import default_linear_solver, epoch_grid
+    from ..montecarlo.sam import default_linear_solver, epoch_grid, make_sam_every_epoch_fn
 
     if args.runs < 1:
         raise SystemExit("jaxsam consistency: --runs must be >= 1")
     out = out_dir(args.out)
     log(cpu_note)
+    log(dist_note)
     sc = _scenario(args)
     L = sc.layout
     K = L.num_epochs
@@ -123,22 +145,34 @@ def run(args) -> int:
             f"{s['bounds_pose'][1]:.2f}), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% of steps, "
             f"ATE {metrics[est]['ate']:.3f} m, {rate:.1f} runs/s")
 
-    n_sam = min(args.runs, 50) if args.sam_runs is None else args.sam_runs
-    every = args.sam_every if args.sam_every > 0 else max(1, (K - 1) // max(args.sam_steps, 1))
-    epochs = epoch_grid(K, every)
+    every_mode = args.sam_mode == "every"
+    n_sam = (args.runs if every_mode else min(args.runs, 50)) if args.sam_runs is None else args.sam_runs
+    every = 1 if every_mode else (args.sam_every if args.sam_every > 0 else max(1, (K - 1) // max(args.sam_steps, 1)))
+    epochs = np.arange(1, K) if every_mode else epoch_grid(K, every)
     if n_sam > 0:
-        ls = default_linear_solver(L, args.linear_solver)
-        log(f"sam: {n_sam} runs x {len(epochs)} epochs (every {every}-th of {K - 1})")
-        res = monte_carlo(make_trial_fn(sc, "sam", epochs=epochs, linear_solver=ls), key, n_sam,
-                          batch_per_device=min(args.sam_batch, n_sam), chunk=1, progress=not args.no_progress,
-                          desc="sam")
+        ls = default_linear_solver(L, "chain" if every_mode else args.linear_solver)
+        if every_mode:
+            log(f"sam: {n_sam} runs x every epoch ({K - 1}), relinearised every {args.sam_relinearize} "
+                f"epoch(s) with {args.sam_gn_steps} Gauss-Newton step(s)")
+            fn = make_sam_every_epoch_fn(sc, ls, relinearize_every=args.sam_relinearize, gn_steps=args.sam_gn_steps)
+            res = monte_carlo(fn, key, n_sam, batch_per_device=min(args.sam_batch, n_sam),
+                              chunk=args.chunk if args.chunk > 0 else None, progress=not args.no_progress, desc="sam")
+        else:
+            log(f"sam: {n_sam} runs x {len(epochs)} epochs (every {every}-th of {K - 1})")
+            res = monte_carlo(make_trial_fn(sc, "sam", epochs=epochs, linear_solver=ls), key, n_sam,
+                              batch_per_device=min(args.sam_batch, n_sam), chunk=1, progress=not args.no_progress,
+                              desc="sam")
         rate, how = _rate(res, n_sam)
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results["sam"] = (res, s)
         metrics["sam"] = dict(
             _common_metrics(res, s, rate, how), ate_smoothed=float(np.mean(res["ate_smoothed"])),
             solves_per_s=rate * len(epochs), num_runs=n_sam,
-            epochs_evaluated=epochs, steps_evaluated=int(len(epochs)), sam_every=int(every),
+            epochs_evaluated=int(len(epochs)), num_epochs=int(K - 1), epoch_list=epochs,
+            epochs_note="epochs 1..K-1 estimated (epoch 0 is the known first pose, as for the filters)",
+            steps_evaluated=int(len(epochs)), sam_every=int(every), mode=args.sam_mode,
+            relinearize_every=int(args.sam_relinearize) if every_mode else None,
+            gn_steps=int(args.sam_gn_steps) if every_mode else None,
             linear_solver=type(ls).__name__,
             converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])))
         log(f"sam: ANEES pose final {s['anees_pose_final']:.2f} (bounds {s['bounds_pose'][0]:.2f}-"
@@ -154,7 +188,7 @@ def run(args) -> int:
     metrics["scenario"] = dict(name=sc.name, num_epochs=K, dt=L.dt, num_landmarks=L.num_landmarks,
                                num_observations=int(L.obs_pose.size), config=sc.info["config"],
                                devices=jax.device_count(), processes=jax.process_count(), seed=args.seed,
-                               cpu_setup=cpu_note)
+                               cpu_setup=cpu_note, distributed=dist_note)
     if jax.process_index() != 0:
         return 0
 
@@ -166,7 +200,8 @@ def run(args) -> int:
             a = s[f"anees_{kind}"]
             t = t_filter if est != "sam" else epochs * L.dt
             if est == "sam":
-                ax.plot(t, a, "o-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs", ms=5)
+                ax.plot(t, a, "o-" if len(t) < 80 else "-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs",
+                        ms=5)
             else:
                 ax.plot(t, a, "-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs", lw=1.2)
         shown = set()
@@ -194,7 +229,7 @@ def run(args) -> int:
         t = t_filter if est != "sam" else epochs * L.dt
         sig = np.rad2deg(np.mean(res["sigma_heading"], 0))
         err = np.rad2deg(np.sqrt(np.mean(res["heading_err"] ** 2, 0)))
-        mk = "o" if est == "sam" else None
+        mk = "o" if est == "sam" and len(t) < 80 else None
         ax.plot(t, sig, "-", color=colors[est], marker=mk, label=f"{labels[est]}: reported sigma")
         ax.plot(t, err, ":", color=colors[est], marker=mk, label=f"{labels[est]}: RMS error")
     ax.set_xlabel("time (s)")

@@ -148,7 +148,7 @@ def aligned_rmse(est, truth):
     """Position RMSE (m) of ``est`` ``(T, >=2)`` after :func:`align_se2` onto ``truth``: the
     same alignment for every estimate, so estimates in different frames compare fairly."""
     R, t = align_se2(est[:, :2], truth[:, :2])
-    d = (est[:, :2] @ R.T + t) - truth[:, :2]
+    d = (est[:, :2] @ R.T + t[None, :]) - truth[:, :2]
     return jnp.sqrt(jnp.mean(jnp.sum(d * d, -1)))
 
 

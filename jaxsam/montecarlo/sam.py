@@ -292,7 +292,7 @@ def sam_every_epoch(layout, trial, linear_solver, *, relinearize_every: int = 1,
         pts = jnp.where((first_seen == t)[:, None], transform_point(xt[None], trial.obs_z[first_row]), pts)
         ro, (Jx, Jl) = _take(g_obs, idx).linearize(poses, pts)
         f = slot_first[t] * slot_mask[t]                       # (V,) initialising slots
-        Jli = jnp.linalg.inv(Jl + (1.0 - f)[:, None, None] * eye2)
+        Jli = jnp.linalg.inv(Jl + (1.0 - f)[:, None, None] * eye2[None])
         G = -Jli @ Jx * f[:, None, None]                        # (V, 2, 3)
         c = 3 + 2 * obs_lm[idx][:, None] + jnp.arange(2)[None, :]   # (V, 2) rows in P
         nmask = jnp.zeros(nb).at[c.reshape(-1)].max(jnp.repeat(f, 2))

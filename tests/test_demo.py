@@ -5,7 +5,7 @@ from jaxsam.cli import main
 
 def test_demo_cli_writes_figures_and_metrics(tmp_path):
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--steps", "30", "--seed", "2"]) == 0
+    assert main(["demo", "--out", str(out), "--steps", "30", "--seed", "2", "--seeds", "2"]) == 0
     m = json.loads((out / "metrics.json").read_text())
     for k in ("pose_rmse_P_alone", "pose_rmse_Q_alone", "pose_rmse_P_joint", "pose_rmse_Q_joint",
               "landmark_rmse_joint", "final_chi2", "dof"):
@@ -13,6 +13,17 @@ def test_demo_cli_writes_figures_and_metrics(tmp_path):
     # with this noise a correct solve stays at a few centimetres; a broken one would not
     assert 0 < m["pose_rmse_P_joint"] < 0.3 and 0 < m["landmark_rmse_joint"] < 0.3
     assert m["converged"] and m["dof"] > 0 and m["final_chi2"] < 3 * m["dof"]
+    # issue 19: per-seed table, chi2/dof and its band, chi2 per factor kind
+    assert [r["seed"] for r in m["per_seed"]] == [2, 3] and m["slip_vehicle"] == "P"
+    for k in ("pose_rmse_P_alone", "pose_rmse_Q_joint", "chi2_per_dof"):
+        assert abs(m[k] - sum(r[k] for r in m["per_seed"]) / 2) < 1e-12, k
+    lo, hi = m["chi2_per_dof_bounds"]
+    assert 0.8 < lo < 1.0 < hi < 1.2
+    kinds = m["chi2_by_kind"]
+    assert set(kinds) == {"motion", "landmarks_P", "landmarks_Q", "rendezvous"}
+    # the per-kind sums add up to the solver's own cost (computed independently)
+    total = sum(k["chi2"] for k in kinds.values())
+    assert abs(total - sum(r["chi2"] for r in m["per_seed"])) < 1e-6 * total
     for f in ("maps.png", "pose_errors.png"):
         assert (out / f).stat().st_size > 10_000
     assert not list(out.glob(".*tmp*"))  # nothing half-written left behind

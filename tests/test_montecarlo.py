@@ -486,7 +486,7 @@ def test_layout_validation():
 def test_consistency_command_tiny(tmp_path):
     from jaxsam.cli import main
     rc = main(["consistency", "--scenario", "csam", "--epochs", "20", "--runs", "4", "--batch", "2",
-               "--sam-runs", "2", "--sam-steps", "2", "--sam-batch", "2", "--no-progress",
+               "--sam-runs", "2", "--sam-mode", "grid", "--sam-steps", "2", "--sam-batch", "2", "--no-progress",
                "--linear-solver", "dense", "--out", str(tmp_path)])
     assert rc == 0
     m = json.loads((tmp_path / "metrics.json").read_text())

@@ -135,7 +135,7 @@ def align_se2(est_xy, truth_xy):
     ``R est + t ~ truth``."""
     a, b = jnp.asarray(est_xy), jnp.asarray(truth_xy)
     ma, mb = a.mean(0), b.mean(0)
-    A, B = a - ma, b - mb
+    A, B = a - ma[None, :], b - mb[None, :]
     # rotation angle maximising sum b . R a (closed form in 2-D)
     s = jnp.sum(A[:, 0] * B[:, 1] - A[:, 1] * B[:, 0])
     c = jnp.sum(A[:, 0] * B[:, 0] + A[:, 1] * B[:, 1])

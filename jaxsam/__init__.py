@@ -17,6 +17,10 @@ Layout (the folder names are the parts of the paper's system):
 - ``jaxsam.tuning``: noise parameters fitted by gradient through the solver.
 - ``jaxsam.io``: g2o files and real data sets (outside jit).
 - ``jaxsam.plotting``: figures (matplotlib, outside jit).
+- ``jaxsam.log``: the ``jaxsam`` logger and :func:`progress` bars (stderr).
+
+``__version__`` below is the one place the version is written (``pyproject.toml`` reads
+it; ``jaxsam --version`` prints it).
 """
 
 import jax as _jax
@@ -24,3 +28,5 @@ import jax as _jax
 _jax.config.update("jax_enable_x64", True)
 
 __version__ = "0.1.0"
+
+from .log import progress as progress  # noqa: E402

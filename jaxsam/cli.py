@@ -11,7 +11,9 @@ import argparse
 import difflib
 import importlib
 import sys
-import time
+
+from . import __version__
+from .log import progress as progress  # noqa: F401  (re-exported: jaxsam.cli.progress)
 
 # name -> (module, one-line help). Modules define add_arguments(parser) and run(args).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -48,6 +50,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "  jaxsam demo --out out/demo\n"
         "  jaxsam mrclam ../shared/data/mrclam/MRCLAM_Dataset6 --out out/mrclam",
     )
+    parser.add_argument("--version", action="version", version=f"jaxsam {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
@@ -68,35 +71,16 @@ def command_parser(name: str) -> argparse.ArgumentParser:
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
                                      description=_description(module_name, help_text))
     module.add_arguments(parser)
+    _add_verbosity(parser)
     return parser
 
 
-def progress(iterable, total: int | None = None, desc: str = "", file=None):
-    """Yield from ``iterable`` while drawing a text progress bar on stderr.
-
-    A bar redrawn in place on a terminal, one line per 10% otherwise (logs, CI).
-    """
-    file = sys.stderr if file is None else file
-    total = len(iterable) if total is None and hasattr(iterable, "__len__") else total
-    tty = hasattr(file, "isatty") and file.isatty()
-    t0 = time.perf_counter()
-    last = 0
-    for i, item in enumerate(iterable, 1):
-        yield item
-        el = time.perf_counter() - t0
-        if total:
-            frac = i / total
-            if tty:
-                bar = "#" * int(30 * frac)
-                file.write(f"\r{desc} [{bar:<30}] {i}/{total} {el:6.1f} s")
-                if i == total:
-                    file.write("\n")
-            elif int(10 * frac) > last:
-                last = int(10 * frac)
-                file.write(f"{desc} {i}/{total} ({100 * frac:.0f}%) {el:.1f} s\n")
-        elif tty:
-            file.write(f"\r{desc} {i} {el:6.1f} s")
-        file.flush()
+def _add_verbosity(parser: argparse.ArgumentParser) -> None:
+    """``-q`` / ``-v`` of every command: the ``jaxsam`` logger's level (:mod:`jaxsam.log`)."""
+    g = parser.add_argument_group("output")
+    g.add_argument("-q", "--quiet", action="count", default=0,
+                   help="warnings and errors only, no progress bars (stderr)")
+    g.add_argument("-v", "--verbose", action="count", default=0, help="debug messages (stderr)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,7 +98,12 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     args = command_parser(name).parse_args(argv[1:])
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.run(args) or 0)
+    from .experiments._common import command_context
+    from .log import configure
+
+    configure(args.verbose - args.quiet)
+    with command_context(name, args):
+        return int(module.run(args) or 0)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -321,12 +321,30 @@ def test_cli_tune_tiny(tmp_path):
     from jaxsam.cli import main
     out = tmp_path / "tune"
     rc = main(["tune", "--out", str(out), "--runs", "2", "--num-steps", "20", "--num-landmarks", "8",
-               "--max-steps", "2", "--skip-ekf", "--unrolled-iters", "5", "--timing-reps", "1"])
+               "--max-steps", "2", "--skip-ekf", "--unrolled-iters", "5", "--timing-reps", "1",
+               "--check-gradients"])
     assert rc == 0
-    m = json.loads((out / "metrics.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
     for key in ("true", "initial", "fitted", "max_relative_error", "grad_vs_fd_max_rel_error",
                 "grad_time_over_solve_time", "expected_standard_error"):
         assert key in m
     assert m["initial"]["sigma_v"] == pytest.approx(3 * Scenario().sigma_v)
     assert m["grad_vs_fd_max_rel_error"] < 1e-5
     assert os.path.getsize(out / "params.png") > 1000
+
+
+def test_tune_quick_sets_only_the_options_left_at_their_defaults():
+    import argparse
+
+    from jaxsam.experiments.tune import QUICK, add_arguments, apply_quick
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    defaults = vars(p.parse_args(["--out", "x"]))
+    args = p.parse_args(["--out", "x", "--quick", "--runs", "7"])
+    apply_quick(args, defaults)
+    assert args.runs == 7  # given explicitly: kept
+    assert (args.num_steps, args.max_steps, args.skip_ekf) == (QUICK["num_steps"], QUICK["max_steps"], True)
+    assert not args.check_gradients
+    plain = p.parse_args(["--out", "x"])
+    apply_quick(plain, defaults)
+    assert (plain.runs, plain.num_steps) == (32, 100)  # no --quick: untouched

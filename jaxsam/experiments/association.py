@@ -26,7 +26,7 @@ import warnings
 
 import numpy as np
 
-from ._common import Timer, log, out_dir, save_figure, write_json
+from ._common import Timer, log, out_dir, save_figure, write_metrics
 
 
 def add_arguments(parser):
@@ -130,7 +130,7 @@ def run(args) -> int:
                    config=dict(trials=args.trials, steps=args.steps, landmarks=args.landmarks,
                                clutter_per_scan=args.clutter, p_miss=args.p_miss, window=args.window,
                                method=args.method, seed=args.seed))
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics)
 
     rates = [e["outlier_rate"] for e in sweep]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))

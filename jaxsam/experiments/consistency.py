@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import log, out_dir, save_figure, write_json
+from ._common import log, out_dir, save_figure, write_metrics
 
 
 def add_arguments(parser):
@@ -216,7 +216,7 @@ def run(args) -> int:
     save_figure(fig, out / "scenario.png")
     plt.close(fig)
 
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics)
     log(f"consistency: wrote {out}/metrics.json and 4 figures")
     return 0
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import Timer, log, out_dir, save_figure, write_json
+from ._common import Timer, log, out_dir, save_figure, write_metrics
 
 
 def add_arguments(parser):
@@ -144,7 +144,7 @@ def run(args) -> int:
     save_figure(fig, out / "pose_errors.png")
     plt.close(fig)
 
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics, {"compile_s": metrics["compile_plus_first_solve_s"] - metrics["solve_s"], "run_s": metrics["solve_s"]})
     log(f"wrote {out / 'maps.png'}, {out / 'pose_errors.png'}, {out / 'metrics.json'}")
     for k in ("pose_rmse_P_alone", "pose_rmse_Q_alone", "pose_rmse_P_joint", "pose_rmse_Q_joint",
               "landmark_rmse_joint", "final_chi2", "dof"):

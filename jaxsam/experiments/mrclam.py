@@ -64,6 +64,7 @@ from ..horizontal.team import (TeamMeasurements, anchors_from_landmarks, equival
                                integrate_controls, measurement_chi2, pad_problem, team_problem,
                                umeyama_se2)
 from ..io.mrclam import MrclamDataset, default_data_root, load_mrclam
+from ._common import write_metrics
 
 __all__ = ["add_arguments", "run", "main", "prepare", "estimate_noise", "ekf_slam", "ate",
            "Prepared"]
@@ -1018,7 +1019,7 @@ def run(args) -> int:
     ok_ekf = all(metrics["ate_csam"][n] < metrics["ate_ekf"][n] for n, h in zip(names, has_gt) if h)
     metrics["targets"] = {"csam_below_single_sam_every_robot": bool(ok_single),
                           "csam_below_ekf_every_robot": bool(ok_ekf)}
-    _write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics)
     if not args.no_figures:
         _figures(out, ds, P, results, gt_kf, world, csam_lms, T_joint)
     for n in names:

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._common import write_json
+from ._common import write_metrics
 
 __all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "structure_difference",
            "make_solver"]
@@ -299,7 +299,7 @@ def run(args) -> int:
         return 2
     print(json.dumps(report, indent=2))
     if args.json:
-        write_json(args.json, report)
+        write_metrics(args.json, report, {k: report[v] for k, v in (("compile_s", "compile_s"), ("run_s", "solve_s")) if v in report})
     return 0
 
 

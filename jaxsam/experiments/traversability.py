@@ -69,7 +69,7 @@ from .. import grids as G
 from ..geometry import between, compose, wrap_angle
 from ..simulation import terrain as tr
 from ..simulation.scans import simulate_scans
-from ._common import Timer, log, out_dir, save_figure, write_json
+from ._common import Timer, log, out_dir, save_figure, write_metrics
 
 SCENARIOS = ("curb", "corridor", "posts", "ditch", "rough")
 SOURCES = ("ekf", "flat", "imu", "truth")
@@ -806,7 +806,7 @@ def run(args) -> int:
                 shared0.classes, subgrid_polygons(anchors_q0, spec))],
               ms, out / "shared_map.png", xlim)
     plot_z(maps["ekf"].z, ms, out / "z_layer.png", "Z layer (mean height, vertical-EKF poses)", xlim)
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics)
     log(f"wrote {out / 'metrics.json'} and maps in {metrics['total_s']:.1f} s")
     return 0
 

@@ -3,7 +3,7 @@
 1. C-SAM, loss (b) (Laplace marginal likelihood, implicit gradient through the solve): a
    batch of simulated two-vehicle runs without the bad-slip episode (the model is then
    correctly specified); every sigma starts 3x off (x3 / x1/3 alternately); BFGS.
-2. Gradient checks on one run at the initial sigmas: the implicit gradient against central
+2. With ``--check-gradients`` (minutes), before the fit: gradient checks on one run at the initial sigmas: the implicit gradient against central
    finite differences (losses a and b) and against differentiation through unrolled
    Gauss-Newton iterations; timing (after compile) of one value-and-gradient of loss (b)
    against one plain default solve (``LevenbergMarquardt()``, as ``jaxsam.horizontal.solve``)
@@ -16,17 +16,21 @@
    filter's sigmas that have a simulated truth (``range``, ``imu``, ``gyro``, ``body``)
    start 3x off; the rest stay at their defaults.
 
+``--quick`` fits at small settings (4 runs of 20 poses, 10 optimiser steps, no EKF, no
+standard errors) in well under a minute; options given explicitly are kept.
+
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import tempfile
 import time
 
 import numpy as np
+
+from ._common import write_metrics
 
 SAM_FACTORS = (3.0, 1.0 / 3.0, 3.0, 1.0 / 3.0, 3.0)
 SIGMA_NAMES = ("sigma_v", "sigma_vlat", "sigma_omega", "sigma_r", "sigma_beta")
@@ -48,6 +52,27 @@ def add_arguments(parser):
     parser.add_argument("--fd-step", type=float, default=1e-5, help="central-difference step in log sigma")
     parser.add_argument("--timing-reps", type=int, default=5)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quick", action="store_true",
+                        help="small settings (options left at their defaults become "
+                             + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items() if v is not True)
+                             + ", --skip-ekf; no standard errors): a fit in well under a minute")
+    parser.add_argument("--check-gradients", action="store_true",
+                        help="before the fit: gradients vs central differences and vs the unrolled "
+                             "solve, and gradient / solve timings (minutes)")
+
+
+#: What ``--quick`` sets, for the options the user left at their defaults.
+QUICK = {"runs": 4, "num_steps": 20, "num_landmarks": 8, "max_steps": 10, "skip_ekf": True,
+         "unrolled_iters": 5, "timing_reps": 1}
+
+
+def apply_quick(args, defaults: dict) -> None:
+    """``--quick``: every option of :data:`QUICK` still at its default (``defaults``: the
+    parser's) takes the quick value; options given on the command line are kept."""
+    if getattr(args, "quick", False):
+        for k, v in QUICK.items():
+            if getattr(args, k) == defaults[k]:
+                setattr(args, k, v)
 
 
 def _atomic_write(path, text_or_fn):
@@ -140,7 +165,24 @@ def run_sam(args, log):
     run0 = jax.tree.map(lambda x: x[0], data)
     cp0 = joint_problem(sc, layout, run0, init)
 
-    # --- gradient checks (one run, initial sigmas)
+    out = {}
+    if getattr(args, "check_gradients", False):
+        out = _sam_checks(args, log, sc, layout, run0, p0, true, loss_a, loss_b)
+    fit, hist = _sam_fit(args, log, sc, layout, data, run0, p0, true, init, loss_b, cp0)
+    return {**out, **fit}, hist
+
+
+def _sam_checks(args, log, sc, layout, run0, p0, true, loss_a, loss_b):
+    """``--check-gradients``: loss (a), (b) gradients vs central differences, implicit vs
+    unrolled gradient, gradient / solve timings."""
+    import jax
+
+    from ..horizontal.csam import joint_problem
+    from ..horizontal.solver import LevenbergMarquardt, _solve
+    from ..tuning import default_solver, implicit_solve, log_noise, noise_from_log, trajectory_error
+    from ..tuning import unrolled_gauss_newton
+    from ..tuning.implicit import _newton
+
     checks = {}
     for name, loss in (("laplace", loss_b), ("supervised", loss_a)):
         f = jax.jit(lambda p, loss=loss: loss(p, run0))
@@ -196,6 +238,19 @@ def run_sam(args, log):
             f"loss (b) forward {t['loss_forward_s'] * 1e3:.0f} ms, value+gradient {t['value_and_grad_s'] * 1e3:.0f} ms: "
             f"gradient / plain solve {t['grad_over_plain_solve']:.2f} wall, {t['grad_over_plain_solve_cpu']:.2f} CPU")
     ratio = max(t["grad_over_plain_solve"] for t in timing.values())
+    return {"grad_checks": checks, "grad_vs_unrolled_max_rel_error": unrolled_err,
+            "timing": timing, "grad_time_over_solve_time": ratio}
+
+
+def _sam_fit(args, log, sc, layout, data, run0, p0, true, init, loss_b, cp0):
+    """The fit of loss (b) on the batch, its unconverged-run counts and standard errors."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..horizontal.csam import joint_problem
+    from ..tuning import batch_loss, implicit_solve, noise_from_log, tune
+
+    quick = getattr(args, "quick", False)
 
     # runs whose implicit solve (LM first stage + Newton) does not converge get an approximate
     # gradient (status != 0): count them at the start and at the fit
@@ -208,15 +263,16 @@ def run_sam(args, log):
     def n_unconverged(p):
         return int(jnp.sum(statuses(p, data) != 0))
 
-    unconverged = {"initial": n_unconverged(p0)}
+    unconverged = {"initial": n_unconverged(p0)} if not quick else {}
 
     # --- the fit
     log(f"tune: fitting loss (b) on {args.runs} runs of {args.num_steps} steps, start {SAM_FACTORS} x true")
     res = tune(loss_b, p0, data, max_steps=args.max_steps, print_fn=log, names=SIGMA_NAMES)
     fitted = noise_from_log(res.params)
-    unconverged["fitted"] = n_unconverged(res.params)
-    log(f"tune: runs whose implicit solve did not converge: {unconverged['initial']} of {args.runs} "
-        f"at the start, {unconverged['fitted']} at the fit")
+    if not quick:
+        unconverged["fitted"] = n_unconverged(res.params)
+        log(f"tune: runs whose implicit solve did not converge: {unconverged['initial']} of {args.runs} "
+            f"at the start, {unconverged['fitted']} at the fit")
     rel = np.abs(_flat(fitted) / _flat(true) - 1.0)
     hist = np.exp(np.stack([_flat(h) for h in res.history])) / _flat(true)[None]
     log(f"tune: fitted / true = {np.array2string(_flat(fitted) / _flat(true), precision=4)}; "
@@ -224,9 +280,11 @@ def run_sam(args, log):
     # statistical error of the estimate: inverse observed information at the fit
     m_run = int(sum(int(np.sum(np.asarray(g.weight) > 0)) * g.dim for g in cp0.problem.groups))
     g_batch = jax.jit(jax.grad(lambda p: batch_loss(loss_b, p, data, "auto")))
-    se = _standard_errors(g_batch, res.params, 1e-3, args.runs * m_run)
-    log(f"tune: expected standard error of log sigma (~ relative error) at the fit: "
-        f"{np.array2string(se, precision=4)}; |fitted/true - 1| / SE = {np.array2string(rel / se, precision=2)}")
+    se = (_standard_errors(g_batch, res.params, 1e-3, args.runs * m_run) if not quick
+          else np.full(len(SIGMA_NAMES), np.nan))
+    if not quick:
+        log(f"tune: expected standard error of log sigma (~ relative error) at the fit: "
+            f"{np.array2string(se, precision=4)}; |fitted/true - 1| / SE = {np.array2string(rel / se, precision=2)}")
     return {
         "true": dict(zip(SIGMA_NAMES, _flat(true).tolist())),
         "initial": dict(zip(SIGMA_NAMES, _flat(init).tolist())),
@@ -237,9 +295,7 @@ def run_sam(args, log):
         "num_steps": res.num_steps, "converged": bool(res.converged), "seconds": res.seconds,
         "expected_standard_error": dict(zip(SIGMA_NAMES, se.tolist())),
         "max_error_over_standard_error": float(np.max(rel / se)),
-        "grad_checks": checks, "grad_vs_unrolled_max_rel_error": unrolled_err,
         "unconverged_runs": unconverged,
-        "timing": timing, "grad_time_over_solve_time": ratio,
         "num_runs": args.runs, "num_poses_per_vehicle": args.num_steps,
         "residuals_per_run": m_run,
     }, hist
@@ -285,9 +341,13 @@ def run_ekf(args, log):
     p0 = {k: jnp.log(jnp.asarray(v)) for k, v in init.items()}
     run0 = jax.tree.map(lambda x: x[0], inputs)
     f = jax.jit(lambda p: loss(p, run0))
-    g = jax.jit(jax.grad(lambda p: loss(p, run0)))(p0)
-    err, gl, fd = _fd_check(f, g, p0, args.fd_step)
-    log(f"tune: grad check loss (c) vertical EKF: max rel error vs central FD {err:.2e}")
+    grad_check = None
+    if getattr(args, "check_gradients", False):
+        g = jax.jit(jax.grad(lambda p: loss(p, run0)))(p0)
+        err, gl, fd = _fd_check(f, g, p0, args.fd_step)
+        grad_check = {"grad": gl.tolist(), "fd": fd.tolist(), "max_rel_error": err,
+                      "order": sorted(VERTICAL_TRUE_FIELDS)}
+        log(f"tune: grad check loss (c) vertical EKF: max rel error vs central FD {err:.2e}")
     log(f"tune: fitting loss (c) on {args.ekf_runs} drives of {args.ekf_duration:g} s")
     res = tune(loss, p0, inputs, max_steps=args.max_steps, print_fn=log,
                names=sorted(VERTICAL_TRUE_FIELDS))
@@ -308,8 +368,7 @@ def run_ekf(args, log):
         "max_relative_error": float(max(rel.values())), "loss_history": res.losses.tolist(),
         "expected_standard_error": se,
         "num_steps": res.num_steps, "converged": bool(res.converged), "seconds": res.seconds,
-        "grad_check": {"grad": gl.tolist(), "fd": fd.tolist(), "max_rel_error": err,
-                       "order": names},
+        "grad_check": grad_check,
         "held_at_default": [k for k in V.NoiseParams._fields if k not in VERTICAL_TRUE_FIELDS],
         "num_runs": args.ekf_runs, "duration_s": args.ekf_duration,
     }, (hist, names)
@@ -335,27 +394,35 @@ def run(args) -> int:
 
     import jaxsam  # noqa: F401  (float64)
 
+    import argparse
+
+    from ._common import log
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    apply_quick(args, vars(parser.parse_args(["--out", args.out])))
     os.makedirs(args.out, exist_ok=True)
 
-    def log(msg):
-        print(msg, flush=True)
-
+    t0 = time.perf_counter()
     sam, sam_hist = run_sam(args, log)
     metrics = {
         "true": sam["true"], "initial": sam["initial"], "fitted": sam["fitted"],
         "max_relative_error": sam["max_relative_error"],
         "expected_standard_error": sam["expected_standard_error"],
-        "grad_vs_fd_max_rel_error": max(c["max_rel_error"] for c in sam["grad_checks"].values()),
-        "grad_vs_unrolled_max_rel_error": sam["grad_vs_unrolled_max_rel_error"],
-        "grad_time_over_solve_time": sam["grad_time_over_solve_time"],
-        "sam": sam,
+        "sam": sam, "quick": bool(args.quick), "checked_gradients": bool(args.check_gradients),
     }
+    if args.check_gradients:
+        metrics.update({
+            "grad_vs_fd_max_rel_error": max(c["max_rel_error"] for c in sam["grad_checks"].values()),
+            "grad_vs_unrolled_max_rel_error": sam["grad_vs_unrolled_max_rel_error"],
+            "grad_time_over_solve_time": sam["grad_time_over_solve_time"]})
     ekf_hist = None
     if not args.skip_ekf:
         ekf, ekf_hist = run_ekf(args, log)
         metrics["ekf"] = ekf
         metrics["ekf_max_relative_error"] = ekf["max_relative_error"]
-        metrics["ekf_grad_vs_fd_max_rel_error"] = ekf["grad_check"]["max_rel_error"]
+        if ekf["grad_check"] is not None:
+            metrics["ekf_grad_vs_fd_max_rel_error"] = ekf["grad_check"]["max_rel_error"]
 
     ncol = 1 if ekf_hist is None else 2
     fig, axes = plt.subplots(1, ncol, figsize=(6.5 * ncol, 4.2), squeeze=False)
@@ -367,7 +434,7 @@ def run(args) -> int:
     fig.tight_layout()
     _atomic_write(os.path.join(args.out, "params.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
     plt.close(fig)
-    _atomic_write(os.path.join(args.out, "metrics.json"), json.dumps(metrics, indent=2))
+    write_metrics(args.out, metrics, {"run_s": time.perf_counter() - t0})
     log(f"tune: wrote {args.out}/metrics.json and params.png")
     return 0
 

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from ._common import Timer, log, out_dir, save_figure, write_json
+from ._common import Timer, log, out_dir, save_figure, write_metrics
 
 SCENARIOS = ("corridor", "curb")
 
@@ -167,7 +167,7 @@ def run(args) -> int:
         "filter_time_s": t_filter.s, "filter_compile_and_run_s": t_compile.s,
         "simulation_time_s": t_sim.s,
     }
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics, {"compile_s": metrics["filter_compile_and_run_s"] - metrics["filter_time_s"], "run_s": metrics["filter_time_s"]})
     log(f"ground RMS: EKF {g_ekf:.4f} m, flat {g_flat:.4f} m, IMU-only {g_imu:.4f} m; "
         f"pitch RMS: EKF {p_ekf:.3f} deg, IMU {p_imu:.3f} deg; ANEES {metrics['anees']:.2f} "
         f"(median {metrics['anees_median_over_time']:.2f}) bounds [{lo:.3f}, {hi:.3f}]")

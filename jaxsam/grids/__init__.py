@@ -1,6 +1,7 @@
 """Traversability grids (paper section IV.A, Fig. 10): scans to 3D points with the full
 pose, split-and-merge lines with slope and roughness, sub-grid worlds anchored to SAM
-poses (layers Traversability, Z, Features), merged maps and maps shared between vehicles."""
+poses (layers Traversability, Z, Features), merged maps and maps shared between vehicles,
+and their evaluation (observed cells, cell metrics, split-and-merge throughput)."""
 
 from ._classify import (
     CLASS_NAMES as CLASS_NAMES,
@@ -13,6 +14,11 @@ from ._classify import (
     label_points as label_points,
     label_scan as label_scan,
     label_scans as label_scans,
+)
+from ._evaluation import (
+    map_metrics as map_metrics,
+    observed_cells as observed_cells,
+    split_merge_rate as split_merge_rate,
 )
 from ._maps import (
     MapSpec as MapSpec,

@@ -1,5 +1,12 @@
-"""Figures (matplotlib, Agg backend); outside jit and outside the numeric core's import."""
+"""Figures (matplotlib, Agg backend); outside jit and outside the numeric core's import.
+
+- :mod:`jaxsam.plotting.maps`: trajectories, landmarks and covariance ellipses (Fig. 5, 7, 8);
+- :mod:`jaxsam.plotting.traversability`: class maps and height layers (Fig. 10, 14, 18).
+"""
 
 from .maps import covariance_ellipse, plot_map
+from .traversability import (CLASS_COLORS, data_xlim, plot_class_maps, plot_height_map,
+                             subgrid_polygons)
 
-__all__ = ["covariance_ellipse", "plot_map"]
+__all__ = ["CLASS_COLORS", "covariance_ellipse", "data_xlim", "plot_class_maps", "plot_height_map",
+           "plot_map", "subgrid_polygons"]

@@ -87,11 +87,15 @@ def test_solve_one_file(files, reference, tmp_path, capsys):
     out, rep = tmp_path / "out.g2o", tmp_path / "rep.json"
     assert main(["solve", str(files["a"]), "-o", str(out), "--json", str(rep)]) == 0
     printed = json.loads(capsys.readouterr().out)
-    report = json.loads(rep.read_text())
+    env = json.loads(rep.read_text())
+    report = env["metrics"]
     assert printed == report
+    assert env["command"] == "solve" and env["args"]["json"] == str(rep)
     assert KEYS <= set(report)
     assert report["converged"] is True and report["iterations"] >= 1
-    assert report["compile_s"] > 0 and report["solve_s"] > 0
+    # a compiled solve of 8 poses and 3 points runs in milliseconds; its compile takes seconds
+    assert env["timings"]["compile_s"] == report["compile_s"] and env["timings"]["run_s"] == report["solve_s"]
+    assert env["timings"]["run_s"] < 0.5 * env["timings"]["compile_s"]
     g, ref_cost, (ref_poses, ref_points) = reference["a"]
     assert report["initial_chi2"] == pytest.approx(g2o_chi2(g), rel=1e-12)
     assert report["final_chi2"] < 0.5 * report["initial_chi2"]
@@ -117,7 +121,7 @@ def test_solve_batch_matches_single_and_reference(files, reference, tmp_path, ca
             "--json", str(rep)]
     assert main(argv) == 0
     capsys.readouterr()
-    report = json.loads(rep.read_text())
+    report = json.loads(rep.read_text())["metrics"]
     assert report["batch_size"] == 2 and report["solve_s"] > 0 and report["compile_s"] > 0
     assert [r["file"] for r in report["files"]] == [str(files["a"]), str(files["b"])]
     for r, k in zip(report["files"], ("a", "b")):
@@ -199,7 +203,7 @@ def test_batch_with_chain_solver_and_gauss_newton(files, reference, tmp_path, ca
     assert main(["solve", "--batch", str(files["a"]), str(files["b"]), "--method", "gn",
                  "--linear-solver", "chain", "--json", str(rep)]) == 0
     capsys.readouterr()
-    report = json.loads(rep.read_text())
+    report = json.loads(rep.read_text())["metrics"]
     assert report["linear_solver"] == "ChainSchur"
     for r, k in zip(report["files"], ("a", "b")):
         assert r["converged"] is True

@@ -6,7 +6,15 @@ from jaxsam.cli import main
 def test_demo_cli_writes_figures_and_metrics(tmp_path):
     out = tmp_path / "demo"
     assert main(["demo", "--out", str(out), "--steps", "30", "--seed", "2"]) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    env = json.loads((out / "metrics.json").read_text())
+    # the one envelope of every command
+    assert set(env) == {"jaxsam_version", "command", "args", "metrics", "timings"}
+    assert env["command"] == "demo" and env["args"]["steps"] == 30 and env["args"]["seed"] == 2
+    import jaxsam
+    assert env["jaxsam_version"] == jaxsam.__version__
+    assert set(env["timings"]) == {"compile_s", "run_s", "wall_s"}
+    assert env["timings"]["wall_s"] > env["timings"]["run_s"]
+    m = env["metrics"]
     for k in ("pose_rmse_P_alone", "pose_rmse_Q_alone", "pose_rmse_P_joint", "pose_rmse_Q_joint",
               "landmark_rmse_joint", "final_chi2", "dof"):
         assert k in m, k

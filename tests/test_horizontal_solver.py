@@ -153,18 +153,28 @@ def test_chi2_over_50_seeded_problems_in_99_band(layout):
 
 
 def test_batch_does_not_recompile_for_new_data(layout):
-    from jaxsam.horizontal import solver as S
-
     def batch(seed):
         keys = jax.random.split(jax.random.PRNGKey(seed), 3)
         probs = [vehicle_problem(SMALL, layout, simulate(k, SMALL, layout), 0) for k in keys]
         return (hz.stack_problems([p.problem for p in probs]),
                 Values(jnp.stack([p.init.poses for p in probs]), jnp.stack([p.init.points for p in probs])))
 
-    hz.solve_batch(*batch(1))
-    n = S._solve_batch._cached._cache_size()
-    hz.solve_batch(*batch(2))
-    assert S._solve_batch._cached._cache_size() == n
+    b1, b2 = batch(1), batch(2)
+    compiles = []
+
+    def listen(name, _secs, **_kw):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        jax.block_until_ready(hz.solve_batch(*b1))
+        n = len(compiles)
+        jax.block_until_ready(hz.solve_batch(*b2))
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert n >= 1  # the first batch compiles (the listener sees it)
+    assert len(compiles) == n  # new data, same structure: no XLA compile
 
 
 def test_marginals_equal_blocks_of_dense_inverse(layout):

@@ -489,7 +489,7 @@ def test_consistency_command_tiny(tmp_path):
                "--sam-runs", "2", "--sam-steps", "2", "--sam-batch", "2", "--no-progress",
                "--linear-solver", "dense", "--out", str(tmp_path)])
     assert rc == 0
-    m = json.loads((tmp_path / "metrics.json").read_text())
+    m = json.loads((tmp_path / "metrics.json").read_text())["metrics"]
     for est in ("ekf", "fej", "sam"):
         for k in ("anees_pose_final", "fraction_of_steps_inside_bounds", "ate", "runs_per_s"):
             assert k in m[est] and m[est][k] is not None, (est, k)

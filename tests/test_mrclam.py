@@ -330,7 +330,7 @@ def test_experiment_end_to_end(tmp_path):
     args = E.argparse.Namespace(dataset=str(folder), out=str(out), rate=0.5, t_max=None, robots=None,
                                 train_fraction=0.5, linear_solver="dense", no_figures=False)
     assert E.run(args) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
     for k in ("ate_dead_reckoning", "ate_single_sam", "ate_ekf", "ate_csam", "landmark_rmse", "solve_s"):
         assert k in m
     assert set(m["ate_csam"]) == {"1", "2", "3"}

@@ -67,7 +67,7 @@ def test_experiment_writes_metrics_and_figures(tmp_path, scenario):
     out = tmp_path / scenario
     assert main(["vertical", "--scenario", scenario, "--runs", "2", "--duration", "8",
                  "--out", str(out)]) == 0
-    m = json.loads((out / "metrics.json").read_text())
+    m = json.loads((out / "metrics.json").read_text())["metrics"]
     for k in ("ground_rmse_ekf", "ground_rmse_flat", "ground_rmse_imu", "pitch_rmse_ekf",
               "pitch_rmse_imu", "anees", "anees_bounds"):
         assert k in m, k

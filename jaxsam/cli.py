@@ -48,7 +48,7 @@ def _build_parser() -> argparse.ArgumentParser:
         "its --out folder, printing progress on stderr.",
         epilog="Run 'jaxsam COMMAND --help' for what a command does and its options, e.g.\n"
         "  jaxsam demo --out out/demo\n"
-        "  jaxsam mrclam ../shared/data/mrclam/MRCLAM_Dataset6 --out out/mrclam",
+        "  jaxsam mrclam DATA/mrclam/MRCLAM_Dataset6 --out out/mrclam",
     )
     parser.add_argument("--version", action="version", version=f"jaxsam {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")

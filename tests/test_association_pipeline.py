@@ -123,12 +123,17 @@ def test_experiment_tiny(tmp_path):
     rc = main(["association", "--out", str(tmp_path), "--steps", "40", "--landmarks", "10", "--trials", "1",
                "--rates", "0", "0.2"])
     assert rc == 0
-    m = json.loads((tmp_path / "metrics.json").read_text())
-    assert len(m["sweep"]) == 2
+    env = json.loads((tmp_path / "metrics.json").read_text())
+    assert env["command"] == "association" and env["args"]["rates"] == [0.0, 0.2]
+    m = env["metrics"]
+    assert [e["outlier_rate"] for e in m["sweep"]] == [0.0, 0.2]
+    # Reference run (seed 0, CPU, x64): every rendezvous and landmark decision right at both
+    # rates, joint map RMSE 0.284 m, the oracle's (true associations) to 1e-6.
     for e in m["sweep"]:
-        for k in ("outlier_rate", "rendezvous_precision", "rendezvous_recall", "landmark_association_f1",
-                  "joint_map_rmse", "joint_map_rmse_oracle"):
-            assert k in e
-    assert m["all_rejected_case"]["aligned"] is False
-    assert (tmp_path / "association_sweep.png").stat().st_size > 0
-    assert (tmp_path / "association_map.png").stat().st_size > 0
+        assert e["rendezvous_precision"] == 1.0 and e["rendezvous_recall"] == 1.0, e
+        assert e["landmark_association_f1"] == 1.0, e
+        assert e["joint_map_rmse"] == pytest.approx(0.284, abs=0.02)
+        assert e["joint_map_rmse"] == pytest.approx(e["joint_map_rmse_oracle"], rel=0.01)
+    assert m["all_rejected_case"]["aligned"] is False and m["all_rejected_case"]["warned"] is True
+    assert (tmp_path / "association_sweep.png").stat().st_size > 10_000
+    assert (tmp_path / "association_map.png").stat().st_size > 10_000

@@ -2,8 +2,10 @@
 
 The tuning notebook is marked slow (``-m slow``); the others run in the default set.
 
-A notebook that raises fails the test with the failing cell's traceback; the notebooks are
-never stored with outputs, so this is what keeps them from rotting.
+A notebook that raises fails the test with the failing cell's traceback. The notebooks are
+stored executed at these settings, outputs kept so that they read without running, and
+without run-dependent metadata (``python tools/execute_notebooks.py`` re-executes them);
+this test runs them again from scratch, so stored outputs cannot hide a broken notebook.
 """
 
 import os
@@ -34,9 +36,14 @@ def test_notebook_runs(path, monkeypatch, tmp_path):
     monkeypatch.setenv("JAXSAM_NB_SMALL", "1")
     monkeypatch.setenv("MPLBACKEND", "Agg")
     nb = nbformat.read(path, as_version=4)
-    for cell in nb.cells:
-        if cell.cell_type == "code":
-            assert not cell.get("outputs"), f"{path.name}: stored with outputs; clear them"
+    code = [c for c in nb.cells if c.cell_type == "code"]
+    # stored executed, in order, with no error and no volatile metadata
+    assert [c.get("execution_count") for c in code] == list(range(1, len(code) + 1)), \
+        f"{path.name}: not stored executed top to bottom (python tools/execute_notebooks.py)"
+    assert not [o for c in code for o in c.get("outputs", []) if o.get("output_type") == "error"]
+    assert not [c for c in nb.cells if "execution" in c.get("metadata", {})], f"{path.name}: timestamps"
+    for cell in code:
+        cell.outputs, cell.execution_count = [], None  # run from scratch
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
                                      resources={"metadata": {"path": str(tmp_path)}})
     client.execute()

@@ -35,7 +35,7 @@ def strip(nb) -> None:
 def execute(path: Path) -> None:
     nb = nbformat.read(path, as_version=4)
     os.environ["JAXSAM_NB_SMALL"] = "1"
-    os.environ["MPLBACKEND"] = "Agg"
+    os.environ.pop("MPLBACKEND", None)  # the kernel's inline backend stores the figures
     with tempfile.TemporaryDirectory() as d:
         nbclient.NotebookClient(nb, timeout=1800, kernel_name="python3",
                                 resources={"metadata": {"path": d}}).execute()

@@ -40,6 +40,7 @@ from ..geometry import compose, wrap_angle
 from ..plotting import traversability as PT
 from ..simulation import traversability as ST
 from ..simulation.road_csam import ROAD_SENSOR, simulate_csam
+from ..log import progress
 from ._common import Timer, log, out_dir, save_figure, write_metrics
 
 SCENARIOS, SOURCES, EXTENT = ST.SCENARIOS, ST.SOURCES, ST.EXTENT
@@ -132,7 +133,7 @@ def run(args) -> int:
                                               anchor_steps))
 
     maps, grids_of, metrics_of, timing = {}, {}, {}, {}
-    for src in SOURCES:
+    for src in progress(SOURCES, desc="traversability: sub-grids per pose source"):
         with Timer() as tg:
             grids = build(est_p[src], ranges_p)
         # Sub-grids are drawn at their anchors' re-solved (joint C-SAM) estimates.

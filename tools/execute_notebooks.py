@@ -3,7 +3,8 @@
 ``python tools/execute_notebooks.py [NOTEBOOK ...]`` (default: every ``notebooks/*.ipynb``).
 Runs each top to bottom with ``JAXSAM_NB_SMALL=1`` in a temporary folder, keeps the outputs
 (so they show on a repository host without running), and removes what changes from run to
-run: cell execution timestamps, the kernel's Python version, widget state.
+run: cell execution timestamps, the kernel's Python version, widget state, XLA's
+slow-compile alarms on stderr.
 """
 
 from __future__ import annotations
@@ -25,6 +26,10 @@ def strip(nb) -> None:
     for cell in nb.cells:
         for k in VOLATILE_CELL:
             cell.metadata.pop(k, None)
+        if cell.cell_type == "code":  # XLA's "slow compile" alarms: timestamps, thread ids
+            cell.outputs = [o for o in cell.outputs if not (
+                o.get("output_type") == "stream" and o.get("name") == "stderr"
+                and "slow_operation_alarm" in o.get("text", ""))]
     nb.metadata.pop("widgets", None)
     li = nb.metadata.get("language_info")
     if li is not None:

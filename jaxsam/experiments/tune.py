@@ -17,7 +17,9 @@
    start 3x off; the rest stay at their defaults.
 
 ``--quick`` fits at small settings (4 runs of 20 poses, 10 optimiser steps, no EKF, no
-standard errors) in well under a minute; options given explicitly are kept.
+standard errors); options given explicitly are kept. Measured (2026-12-17, 2 shared cores
+at load ~26): 646 s wall, 154 s CPU, nearly all of it the XLA compile of the loss
+gradient; the fit is a smoke test, not converged.
 
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """
@@ -55,7 +57,7 @@ def add_arguments(parser):
     parser.add_argument("--quick", action="store_true",
                         help="small settings (options left at their defaults become "
                              + ", ".join(f"--{k.replace('_', '-')} {v}" for k, v in QUICK.items() if v is not True)
-                             + ", --skip-ekf; no standard errors): a fit in well under a minute")
+                             + ", --skip-ekf; no standard errors): a small fit, its time mostly the gradient's compile")
     parser.add_argument("--check-gradients", action="store_true",
                         help="before the fit: gradients vs central differences and vs the unrolled "
                              "solve, and gradient / solve timings (minutes)")

@@ -419,6 +419,7 @@ def bench_file(path, args, tmp) -> list[dict]:
                 raise RuntimeError(f"exit {rc}: {se.strip()[-800:]}")
             if name == "jaxsam":
                 j = json.loads(rep.read_text())
+                j = j.get("metrics", j)   # the metrics.json envelope
                 row.update(solve_s=j["solve_s"], compile_s=j["compile_s"], iterations=j["iterations"],
                            own_final_cost=j["final_chi2"], own_initial_cost=j["initial_chi2"],
                            status=j.get("status"), linear_solver=j.get("linear_solver"),

@@ -101,7 +101,7 @@ def test_isolated_vertex_gives_the_clean_answer(tmp_path, capsys):
     assert "in no edge and are held fixed" in err
     assert main(["solve", str(src), "--method", "gn", "--json", str(ref)]) == 0
     capsys.readouterr()
-    a, b = json.loads(rep.read_text()), json.loads(ref.read_text())
+    a, b = json.loads(rep.read_text())["metrics"], json.loads(ref.read_text())["metrics"]
     assert a["final_chi2"] == pytest.approx(b["final_chi2"], rel=1e-10)
 
 
@@ -115,7 +115,7 @@ def test_failed_solve_exits_3_and_writes_nothing(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 3 and "the solve failed" in err and "not written" in err
     assert not out.exists()
-    assert json.loads(rep.read_text())["status"] == "failed"
+    assert json.loads(rep.read_text())["metrics"]["status"] == "failed"
     rc = main(["solve", str(u), "--method", "gn", "-o", str(out), "--write-unconverged"])
     capsys.readouterr()
     assert rc == 3 and out.exists()

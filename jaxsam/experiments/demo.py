@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import Timer, log, out_dir, save_figure, write_json
+from ._common import Timer, log, out_dir, save_figure, write_metrics
 
 KINDS = ("motion", "landmarks_P", "landmarks_Q", "rendezvous")
 
@@ -186,7 +186,7 @@ def run(args) -> int:
     save_figure(fig, out / "pose_errors.png")
     plt.close(fig)
 
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics, {"run_s": metrics["solve_s"]})
     log(f"wrote {out / 'maps.png'}, {out / 'pose_errors.png'}, {out / 'metrics.json'} ({t_all.s:.1f} s for {len(seeds)} seeds)")
     for k in ("pose_rmse_P_alone", "pose_rmse_P_joint", "pose_rmse_Q_alone", "pose_rmse_Q_joint",
               "rpe10_Q_alone", "rpe10_Q_joint", "chi2_per_dof"):

@@ -58,7 +58,7 @@ import numpy as np
 from ..datasets import mrclam as D
 from ..datasets.mrclam import _log
 from ..horizontal.team import anchors_from_landmarks
-from ._common import save_figure, write_json
+from ._common import save_figure, write_metrics
 
 __all__ = ["add_arguments", "run", "main"]
 
@@ -247,7 +247,7 @@ def run(args) -> int:
         "csam_below_single_sam_every_robot": all(metrics["ate_csam"][n] < metrics["ate_single_sam"][n] for n in scored),
         "csam_below_ekf_every_robot": all(metrics["ate_csam"][n] < metrics["ate_ekf"][n] for n in scored)}
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "metrics.json", metrics)
+    write_metrics(out, metrics)
     if not args.no_figures:
         from ..plotting.mrclam import mrclam_figures
 

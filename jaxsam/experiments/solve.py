@@ -37,7 +37,7 @@ from pathlib import Path
 from ..datasets.g2o import (solution_report as _result, solve_chunked, solve_graph,  # noqa: F401
                              solve_graphs, structure_difference, timed_compiled as _timed_compiled)
 from ..horizontal.auto import LINEAR_SOLVERS, make_solver  # noqa: F401  (re-exported)
-from ._common import write_json
+from ._common import write_metrics
 
 __all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "solve_chunked",
            "structure_difference", "make_solver"]
@@ -195,7 +195,7 @@ def run(args) -> int:
     code = _exit_code(results)
     print(json.dumps(report, indent=2))
     if args.json:
-        write_json(args.json, report)
+        write_metrics(args.json, report, {k: report[v] for k, v in (("compile_s", "compile_s"), ("run_s", "solve_s")) if v in report})
     for r in results:
         if not r["converged"]:
             kept = "written anyway (--write-unconverged)" if "output" in r else \

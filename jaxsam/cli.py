@@ -332,6 +332,8 @@ def main(argv: list[str] | None = None) -> int:
     from .log import configure
 
     configure(args.verbose - args.quiet)
+    from .cache import enable_compilation_cache
+    enable_compilation_cache()      # $JAXSAM_CACHE_DIR, default ~/.cache/jaxsam/xla ("off" disables)
     with command_context(name, args):
         return _run_guarded(name, module.run, args, debug, hard)
 

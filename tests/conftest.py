@@ -1,5 +1,9 @@
 import os
 
+# the CLI turns on the persistent compilation cache; tests run without it (test_cache
+# sets its own folder)
+os.environ.setdefault("JAXSAM_CACHE_DIR", "off")
+
 import jax
 
 jax.config.update("jax_enable_x64", True)

@@ -193,6 +193,8 @@ def run(args) -> int:
             report["output"] = args.output
         results = [report]
     code = _exit_code(results)
+    from ..cache import compile_events
+    report["compile_cache"] = compile_events()     # compiles / persistent-cache hits this run
     print(json.dumps(report, indent=2))
     if args.json:
         write_metrics(args.json, report, {k: report[v] for k, v in (("compile_s", "compile_s"), ("run_s", "solve_s")) if v in report})

@@ -27,12 +27,11 @@ Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 from __future__ import annotations
 
 import os
-import tempfile
 import time
 
 import numpy as np
 
-from ._common import write_metrics
+from ._common import save_figure, write_metrics
 
 SAM_FACTORS = (3.0, 1.0 / 3.0, 3.0, 1.0 / 3.0, 3.0)
 SIGMA_NAMES = ("sigma_v", "sigma_vlat", "sigma_omega", "sigma_r", "sigma_beta")
@@ -75,22 +74,6 @@ def apply_quick(args, defaults: dict) -> None:
         for k, v in QUICK.items():
             if getattr(args, k) == defaults[k]:
                 setattr(args, k, v)
-
-
-def _atomic_write(path, text_or_fn):
-    d = os.path.dirname(path)
-    fd, tmp = tempfile.mkstemp(dir=d, suffix=".tmp")
-    os.close(fd)
-    try:
-        if callable(text_or_fn):
-            text_or_fn(tmp)
-        else:
-            with open(tmp, "w") as f:
-                f.write(text_or_fn)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
 
 
 def _flat(p):
@@ -147,12 +130,8 @@ def run_sam(args, log):
     import jax.numpy as jnp
 
     from ..horizontal.csam import NoiseParams, joint_problem
-    from ..horizontal.adjoint import newton_solver
-    from ..horizontal.solver import LevenbergMarquardt, damped_loop, solve
     from ..simulation.two_vehicles import Scenario, make_layout, simulate
-    from ..tuning import (batch_loss, csam_laplace_loss, csam_supervised_loss, default_solver,
-                          implicit_solve, log_noise, noise_from_log, trajectory_error, tune,
-                          unrolled_gauss_newton)
+    from ..tuning import csam_laplace_loss, csam_supervised_loss, log_noise
 
     sc = Scenario(num_steps=args.num_steps, num_landmarks=args.num_landmarks, slip_vehicle=-1,
                   seed=args.seed)
@@ -179,11 +158,12 @@ def _sam_checks(args, log, sc, layout, run0, p0, true, loss_a, loss_b):
     unrolled gradient, gradient / solve timings."""
     import jax
 
+    from ..horizontal import DenseCholesky
+    from ..horizontal.adjoint import newton_solver
     from ..horizontal.csam import joint_problem
-    from ..horizontal.solver import LevenbergMarquardt, _solve
+    from ..horizontal.solver import LevenbergMarquardt, damped_loop, solve
     from ..tuning import default_solver, implicit_solve, log_noise, noise_from_log, trajectory_error
     from ..tuning import unrolled_gauss_newton
-    from ..tuning.implicit import _newton
 
     checks = {}
     for name, loss in (("laplace", loss_b), ("supervised", loss_a)):
@@ -227,7 +207,7 @@ def _sam_checks(args, log, sc, layout, run0, p0, true, loss_a, loss_b):
         t = {"plain_solve_iterations": int(s_plain.iterations), "plain_solve_status": int(s_plain.status),
              "first_stage_iterations": int(s_first.iterations), "newton_steps": int(n_newton)}
         for key, fn in (("plain_solve", lambda: plain(p).values), ("first_stage", lambda: first(p).values),
-                        ("newton_stage", lambda: newton(p, s_first.values)[0]),
+                        ("newton_stage", lambda: newton(p, s_first.values)),
                         ("loss_forward", lambda: f_loss(p)), ("value_and_grad", lambda: vg_loss(p))):
             t[key + "_s"], t[key + "_cpu_s"] = _time(fn, args.timing_reps)
         t["grad_over_plain_solve"] = t["value_and_grad_s"] / t["plain_solve_s"]
@@ -434,7 +414,7 @@ def run(args) -> int:
         _plot_history(axes[0, 1], hist, names, 0.15,
                       f"vertical EKF, innovation NLL (c), {args.ekf_runs} drives")
     fig.tight_layout()
-    _atomic_write(os.path.join(args.out, "params.png"), lambda p: fig.savefig(p, dpi=110, format="png"))
+    save_figure(fig, os.path.join(args.out, "params.png"), dpi=110)
     plt.close(fig)
     write_metrics(args.out, metrics, {"run_s": time.perf_counter() - t0})
     log(f"tune: wrote {args.out}/metrics.json and params.png")

@@ -268,7 +268,7 @@ def _hard_exit(msg: str, code: int = EXIT_INTERRUPTED):
         os._exit(code)
 
 
-def _run_guarded(name: str, run, args, debug: bool, hard: bool = False) -> int:
+def run_guarded(name: str, run, args, debug: bool, hard: bool = False) -> int:
     """``run(args)`` with the errors of every layer turned into one line and an exit code."""
     import signal
     import threading
@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     from .cache import enable_compilation_cache
     enable_compilation_cache()      # $JAXSAM_CACHE_DIR, default ~/.cache/jaxsam/xla ("off" disables)
     with command_context(name, args):
-        return _run_guarded(name, module.run, args, debug, hard)
+        return run_guarded(name, module.run, args, debug, hard)
 
 
 if __name__ == "__main__":  # pragma: no cover
@@ -343,3 +343,6 @@ if __name__ == "__main__":  # pragma: no cover
     from jaxsam.cli import main as _main
 
     raise SystemExit(_main())
+
+
+_run_guarded = run_guarded   # the old name

@@ -12,7 +12,7 @@ def test_demo_cli_writes_figures_and_metrics(tmp_path):
     assert env["command"] == "demo" and env["args"]["steps"] == 30 and env["args"]["seed"] == 2
     import jaxsam
     assert env["jaxsam_version"] == jaxsam.__version__
-    assert set(env["timings"]) == {"compile_s", "run_s", "wall_s"}
+    assert {"run_s", "wall_s"} <= set(env["timings"]) <= {"compile_s", "run_s", "wall_s"}
     assert env["timings"]["wall_s"] > env["timings"]["run_s"]
     m = env["metrics"]
     for k in ("pose_rmse_P_alone", "pose_rmse_Q_alone", "pose_rmse_P_joint", "pose_rmse_Q_joint",

@@ -122,7 +122,8 @@ def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam):
     from jaxsam.geometry import compose, transform_point
     from jaxsam.horizontal.linear import DenseCholesky, linearize
     from jaxsam.horizontal.problem import Values
-    from jaxsam.horizontal.solver import _marginals
+    import equinox as eqx
+    from jaxsam.horizontal.solver import marginal_covariances
     from jaxsam.montecarlo.sam import mask_to_epoch, sam_every_epoch, sam_problem
     L, trial, ls = tiny_huang_sam
     K, M = L.num_epochs, L.num_landmarks
@@ -142,7 +143,8 @@ def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam):
         delta = np.asarray(dc.solve(p, system, 0.0))
         x_t = lin[t] + delta[3 * t:3 * t + 3]
         x_t[2] = (x_t[2] + np.pi) % (2 * np.pi) - np.pi
-        pc, lc = _marginals(p, v, jnp.array([t]), jnp.arange(M), dc)
+        # inside jit: no singular check (landmarks not yet seen have no information)
+        pc, lc = eqx.filter_jit(lambda p, v: marginal_covariances(p, v, jnp.array([t]), jnp.arange(M), dc))(p, v)
         np.testing.assert_allclose(r.pose[t - 1], x_t, atol=1e-9)
         np.testing.assert_allclose(r.pose_cov[t - 1], pc[0], rtol=1e-7, atol=1e-13)
         seen = L.first_seen <= t

@@ -24,6 +24,7 @@ from __future__ import annotations
 import sys
 import time
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -32,7 +33,7 @@ from ..geometry import between as _between_j, compose, transform_point as _trans
 from ..horizontal.csam import NoiseParams
 from ..horizontal.motion import body_increment
 from ..horizontal.problem import check_values
-from ..horizontal.solver import _solve_jit
+from ..horizontal.solver import solve as _solve
 from ..horizontal.team import (TeamMeasurements, equivalent_control as _equivalent_control_j,
                                measurement_chi2, pad_problem, team_problem, umeyama_se2)
 from ._mrclam_ekf import ekf_pad, ekf_slam, ekf_slam_montecarlo, mc_ekf_pad  # noqa: F401
@@ -51,9 +52,11 @@ CHI2_2_999 = 13.815510557964274  # 0.999 quantile of chi2 with 2 dof
 MAX_KEYFRAMES = 200_000  # prepare() refuses more keyframes than this (all robots together)
 
 
-def _log(msg: str) -> None:
+def log(msg: str) -> None:
     print(f"[mrclam {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
+
+_SOLVE_NO_ADJOINT = eqx.filter_jit(lambda p, v, s: _solve(p, v, s, adjoint=None))
 
 _CHUNK = 4096   # rows per compiled call of the SE(2) helpers below (one compile per function)
 _JIT: dict = {}
@@ -503,10 +506,10 @@ def solve_timed(problem, values, solver):
     compile_s = 0.0
     if key not in _COMPILED:
         t = time.perf_counter()
-        _COMPILED[key] = _solve_jit.lower(problem, values, solver, None).compile()  # no adjoint
+        _COMPILED[key] = _SOLVE_NO_ADJOINT.lower(problem, values, solver).compile()
         compile_s = time.perf_counter() - t
     t = time.perf_counter()
-    sol = _COMPILED[key](problem, values, solver, None)
+    sol = _COMPILED[key](problem, values, solver)
     jax.block_until_ready(sol.values)
     return sol, time.perf_counter() - t, compile_s
 
@@ -549,7 +552,7 @@ def solve_gated(meas, noise, robots, solver, *, poses_local=None, anchors0=None,
         except ValueError as e:  # gating cut a robot off: keep its rows rather than lose it
             if "cannot be aligned" not in str(e):
                 raise
-            _log("      gating would disconnect a robot: outlier masking skipped for this pass")
+            log("      gating would disconnect a robot: outlier masking skipped for this pass")
             lmw = np.ones_like(lmw) if lm_weight is None else np.asarray(lm_weight, float).copy()
             rdw = np.ones_like(rdw) if rdv_weight is None else np.asarray(rdv_weight, float).copy()
             tp_new = team_problem(meas, noise, robots, lm_weight=lmw, rdv_weight=rdw,
@@ -572,3 +575,6 @@ def world_poses(tp, sol):
             p = compose(sol.values.poses[tp.anchors[i]][None], p)
         out.append(np.asarray(p))
     return out
+
+
+_log = log   # the old name

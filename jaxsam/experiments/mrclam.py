@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from ..datasets import mrclam as D
-from ..datasets.mrclam import _log
+from ..datasets.mrclam import log as _log
 from ..horizontal.team import anchors_from_landmarks
 from ._common import save_figure, write_metrics
 
@@ -266,7 +266,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    from ..cli import _run_guarded
+    from ..cli import run_guarded as _run_guarded
 
     p = argparse.ArgumentParser(prog="jaxsam mrclam", description=__doc__.splitlines()[0])
     add_arguments(p)

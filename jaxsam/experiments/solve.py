@@ -210,7 +210,7 @@ def run(args) -> int:
 
 
 def main(argv=None) -> int:
-    from ..cli import _run_guarded
+    from ..cli import run_guarded as _run_guarded
 
     parser = argparse.ArgumentParser(prog="jaxsam solve", description=__doc__.splitlines()[0])
     add_arguments(parser)

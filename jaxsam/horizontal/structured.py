@@ -355,7 +355,7 @@ class ChainSchur(AbstractLinearSolver):
         Hbb = buf[18 * S + 3 * S * b:-1].reshape(b, b)
         return ChainSystem(D, L, E, Hbb, g * free, buf[self.diag_index])
 
-    def _solve_matrix(self, system: ChainSystem, R, damping=None):
+    def solve_matrix(self, system: ChainSystem, R, damping=None):
         """``(H + damping * clip(diag H)) X = R`` for ``R`` ``(n, m)`` in flat order."""
         D, Hbb = system.D, system.Hbb
         if damping is not None:
@@ -369,11 +369,11 @@ class ChainSchur(AbstractLinearSolver):
 
     def solve(self, problem, system: ChainSystem, damping):
         free = problem.free_mask()
-        return -self._solve_matrix(system, system.g[:, None], damping)[:, 0] * free
+        return -self.solve_matrix(system, system.g[:, None], damping)[:, 0] * free
 
     def solve_rhs(self, problem, system: ChainSystem, rhs):
         free = problem.free_mask()
-        return self._solve_matrix(system, (rhs * free)[:, None])[:, 0] * free
+        return self.solve_matrix(system, (rhs * free)[:, None])[:, 0] * free
 
     def logdet(self, problem, system: ChainSystem):
         """``log det H``: the chain's block-Cholesky diagonal plus the Schur complement's."""
@@ -383,4 +383,4 @@ class ChainSchur(AbstractLinearSolver):
         n, k = self.num_variables, cols.shape[0]
         free = problem.free_mask()
         E = jnp.zeros((n, k), free.dtype).at[cols, jnp.arange(k)].set(1.0)
-        return self._solve_matrix(system, E * free[:, None]) * free[:, None] * free[cols][None, :]
+        return self.solve_matrix(system, E * free[:, None]) * free[:, None] * free[cols][None, :]

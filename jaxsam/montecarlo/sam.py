@@ -223,7 +223,7 @@ def _chain_step_and_cov(ls, problem, values, cols):
     free = problem.free_mask()
     n, k = free.shape[0], cols.shape[0]
     E = jnp.zeros((n, k)).at[cols, jnp.arange(k)].set(1.0) * free[:, None]
-    X = ls._solve_matrix(system, jnp.concatenate([(system.g * free)[:, None], E], 1))
+    X = ls.solve_matrix(system, jnp.concatenate([(system.g * free)[:, None], E], 1))
     return -X[:, 0] * free, X[:, 1:] * free[:, None] * free[cols][None, :]
 
 

@@ -34,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..vertical import _model as M
+from ..vertical import model as M
 from ..vertical._filter import FilterInputs
 from ..vertical._model import DEG, Vehicle
 from .terrain import Terrain, height_at, height_gradient, raycast

@@ -30,6 +30,7 @@ from ._filter import (
     update as update,
     vertical_filter as vertical_filter,
 )
+from . import _model as model  # the measurement model (pure functions), public as jaxsam.vertical.model
 from ._grid import Grid as Grid
 from ._grid import read as grid_read
 from ._grid import write as grid_write

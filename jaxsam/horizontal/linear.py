@@ -113,6 +113,21 @@ def dense_normal_equations(problem, lin: Linearization) -> DenseSystem:
     return DenseSystem(H, g * free)
 
 
+def scatter_normal_equations(problem, lin: Linearization, maps, gcols, diag_index, size: int):
+    """``H`` into a flat buffer of ``size`` entries by precomputed scatter maps (one per group,
+    ``(k, D, D)`` buffer indices of each factor's ``J^T J``; ``gcols`` its ``(k, D)`` columns),
+    the diagonal of fixed variables set to 1 (``diag_index``: each variable's diagonal entry),
+    and ``g = A^T r`` (fixed entries 0): ``(buf, g)``. Used by the structured and sparse solvers."""
+    free = problem.free_mask()
+    buf = jnp.zeros((size,), free.dtype)
+    g = jnp.zeros((problem.num_variables,), free.dtype)
+    for r, J, mp, cols in zip(lin.residuals, lin.jacobians, maps, gcols):
+        Jc = jnp.concatenate(J, 2) * free[cols][:, None, :]       # (k, d, D)
+        buf = buf.at[mp.reshape(-1)].add(jnp.einsum("kda,kdb->kab", Jc, Jc).reshape(-1))
+        g = g.at[cols.reshape(-1)].add(jnp.einsum("kda,kd->ka", Jc, r).reshape(-1))
+    return buf.at[diag_index].add(1.0 - free), g * free
+
+
 class DenseCholesky(AbstractLinearSolver):
     """Dense normal equations and Cholesky: ``O(n^3)``, for small problems and references."""
 

@@ -52,7 +52,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
-from .linear import AbstractLinearSolver, Linearization
+from .linear import AbstractLinearSolver, Linearization, scatter_normal_equations
 from .structured import _group_columns, _np_index
 
 __all__ = ["SparseCholesky", "SparseSystem", "sparse_structure", "SparseStructure"]
@@ -482,16 +482,8 @@ class SparseCholesky(AbstractLinearSolver):
 
     def build(self, problem, lin: Linearization) -> SparseSystem:
         self._check(problem)
-        n = self.num_variables
-        free = problem.free_mask()
-        buf = jnp.zeros((self.buf_size,), free.dtype)
-        g = jnp.zeros((n,), free.dtype)
-        for r, J, mp, cols in zip(lin.residuals, lin.jacobians, self.maps, self.gcols):
-            Jc = jnp.concatenate(J, 2) * free[cols][:, None, :]       # (k, d, D)
-            buf = buf.at[mp.reshape(-1)].add(jnp.einsum("kda,kdb->kab", Jc, Jc).reshape(-1))
-            g = g.at[cols.reshape(-1)].add(jnp.einsum("kda,kd->ka", Jc, r).reshape(-1))
-        buf = buf.at[self.diag_index].add(1.0 - free)
-        return SparseSystem(buf, g * free, buf[self.diag_index])
+        buf, g = scatter_normal_equations(problem, lin, self.maps, self.gcols, self.diag_index, self.buf_size)
+        return SparseSystem(buf, g, buf[self.diag_index])
 
     # -- numeric factorisation and solves ------------------------------------------------
 

@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linear import AbstractLinearSolver, Linearization
+from .linear import AbstractLinearSolver, Linearization, scatter_normal_equations
 from .variables import Pose2
 
 __all__ = ["ChainSchur", "ChainSystem", "chain_structure", "ChainStructure"]
@@ -339,21 +339,14 @@ class ChainSchur(AbstractLinearSolver):
 
     def build(self, problem, lin: Linearization) -> ChainSystem:
         self._check(problem)
-        S, b, n = self.num_chain, self.num_border, self.num_variables
-        free = problem.free_mask()
-        size = 18 * S + 3 * S * b + b * b + 1
-        buf = jnp.zeros((size,), free.dtype)
-        g = jnp.zeros((n,), free.dtype)
-        for r, J, mp, cols in zip(lin.residuals, lin.jacobians, self.maps, self.gcols):
-            Jc = jnp.concatenate(J, 2) * free[cols][:, None, :]       # (k, d, D)
-            buf = buf.at[mp.reshape(-1)].add(jnp.einsum("kda,kdb->kab", Jc, Jc).reshape(-1))
-            g = g.at[cols.reshape(-1)].add(jnp.einsum("kda,kd->ka", Jc, r).reshape(-1))
-        buf = buf.at[self.diag_index].add(1.0 - free)
+        S, b = self.num_chain, self.num_border
+        buf, g = scatter_normal_equations(problem, lin, self.maps, self.gcols, self.diag_index,
+                                          18 * S + 3 * S * b + b * b + 1)
         D = buf[:9 * S].reshape(S, 3, 3)
         L = buf[9 * S:18 * S].reshape(S, 3, 3)
         E = buf[18 * S:18 * S + 3 * S * b].reshape(S, 3, b)
         Hbb = buf[18 * S + 3 * S * b:-1].reshape(b, b)
-        return ChainSystem(D, L, E, Hbb, g * free, buf[self.diag_index])
+        return ChainSystem(D, L, E, Hbb, g, buf[self.diag_index])
 
     def solve_matrix(self, system: ChainSystem, R, damping=None):
         """``(H + damping * clip(diag H)) X = R`` for ``R`` ``(n, m)`` in flat order."""

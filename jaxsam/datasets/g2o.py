@@ -73,7 +73,8 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None)
     loop stops when a chunk converges or fails, or after ``solver.max_iters`` iterations in all
     (rounded up to whole chunks). Each call runs through :func:`jaxsam.cli.run_interruptibly`:
     under ``jaxsam`` a Ctrl-C ends the run within about a second (exit 130). Gauss-Newton gives the
-    same iterates as one call; Levenberg-Marquardt restarts its damping at each chunk.
+    same iterates as one call; Levenberg-Marquardt carries its damping from chunk to chunk
+    (``Solution.damping``; only Nielsen's ``nu`` restarts).
     ``progress(stage, iterations, cost, seconds)`` is called once with ``"compiled"`` (seconds:
     the compile time) and after every chunk with ``"chunk"`` (seconds since the first chunk).
     Returns ``(Solution, compile_s, solve_s)``, ``iterations`` summed over the chunks.
@@ -90,14 +91,19 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None)
         raise ValueError(f"--chunk-iters must be >= 1, got {chunk_iters}")
     chunk = dataclasses.replace(solver, max_iters=min(int(chunk_iters), solver.max_iters))
     t0 = time.perf_counter()
+    if hasattr(solver, "initial_lambda"):
+        chunk = dataclasses.replace(chunk, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
     compiled = run_interruptibly(lambda: eqx.filter_jit(solve).lower(problem, values, chunk).compile())
     compile_s = time.perf_counter() - t0
     if progress is not None:
         progress("compiled", 0, float("nan"), compile_s)
     t0 = time.perf_counter()
     total, initial, v = 0, None, values
+    damped = hasattr(solver, "initial_lambda")   # LM: the damping carries over chunk to chunk
     while True:
         sol = run_interruptibly(lambda: jax.block_until_ready(compiled(problem, v, chunk)))
+        if damped:
+            chunk = dataclasses.replace(chunk, initial_lambda=sol.damping)
         total += int(sol.iterations)
         initial = sol.initial_cost if initial is None else initial
         v = sol.values
@@ -105,7 +111,7 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None)
             progress("chunk", total, float(sol.cost), time.perf_counter() - t0)
         if int(sol.status) != MAX_ITERS or total >= solver.max_iters:
             break
-    return (Solution(v, sol.cost, initial, jax.numpy.asarray(total), sol.status), compile_s,
+    return (Solution(v, sol.cost, initial, jax.numpy.asarray(total), sol.status, sol.damping), compile_s,
             time.perf_counter() - t0)
 
 

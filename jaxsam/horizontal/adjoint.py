@@ -134,7 +134,8 @@ def newton_solver(max_steps: int = 100, step_tol: float = 1e-7):
     from .solver import LevenbergMarquardt
     return LevenbergMarquardt(max_iters=int(max_steps), rtol=0.0, atol=0.0, initial_lambda=0.0,
                               min_lambda=1e-9, lambda_floor=1e-6, step_tol=float(step_tol),
-                              accept_rtol=1e-13, hessian="exact", linear_solver=DenseCholesky())
+                              accept_rtol=1e-13, hessian="exact", damping_update="multiplicative",
+                              linear_solver=DenseCholesky())
 
 
 def _exact_ops(problem, values, ls):
@@ -187,9 +188,9 @@ class ImplicitAdjoint(eqx.Module):
 
     def solve(self, problem, values, solver):
         from .solver import Solution
-        v, it, status = _implicit((problem, values), solver, self)
+        v, it, status, lam = _implicit((problem, values), solver, self)
         return Solution(v, cost(problem, v), cost(problem, values), jax.lax.stop_gradient(it),
-                        jax.lax.stop_gradient(status))
+                        jax.lax.stop_gradient(status), jax.lax.stop_gradient(lam))
 
 
 def _polish(problem, sol, solver, adj):
@@ -218,9 +219,9 @@ def _forward(problem, values0, solver, adj, polish):
     from .solver import damped_loop
     sol, _ = damped_loop(problem, values0, solver)
     if not polish:
-        return sol.values, sol.iterations, sol.status
+        return sol.values, sol.iterations, sol.status, sol.damping
     v, status = _polish(problem, sol, solver, adj)
-    return v, sol.iterations, status
+    return v, sol.iterations, status, sol.damping
 
 
 @eqx.filter_custom_vjp

@@ -92,6 +92,12 @@ class AbstractLinearSolver(eqx.Module):
     def logdet(self, problem, system):
         """``log det H`` over the free variables."""
 
+    def gradient_and_diagonal(self, system):
+        """``(g, diag H)`` of a built system, both ``(n,)`` in flat variable order: the LM
+        loop's predicted decrease (gain ratio). Default: the system's ``g`` and ``diag``
+        fields; override for a storage without them."""
+        return system.g, system.diag
+
 
 class DenseSystem(NamedTuple):
     H: jax.Array  # (n, n) with fixed rows/columns replaced by identity
@@ -154,6 +160,9 @@ class DenseCholesky(AbstractLinearSolver):
 
     def logdet(self, problem, system: DenseSystem):
         return logdet_spd(system.H)
+
+    def gradient_and_diagonal(self, system: DenseSystem):
+        return system.g, jnp.diag(system.H)
 
 
 @jax.custom_vjp

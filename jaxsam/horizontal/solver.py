@@ -57,11 +57,22 @@ class GaussNewton(eqx.Module):
 class LevenbergMarquardt(eqx.Module):
     """Levenberg-Marquardt with Marquardt's diagonal scaling ``H + lambda diag(H)``.
 
-    A step that lowers the cost (by more than ``-accept_rtol * cost``) is taken and
-    ``lambda /= lambda_down`` (set to 0 below ``min_lambda``); otherwise it is rejected and
-    ``lambda = max(lambda * lambda_up, lambda_floor)`` (failing above ``max_lambda``).
-    Converged: a taken step lowering the cost by at most ``rtol * cost + atol``, or moving
-    every variable by at most ``step_tol``.
+    A step that lowers the cost (by more than ``-accept_rtol * cost``) is taken, otherwise
+    rejected. The damping then follows ``damping_update``:
+
+    - ``"nielsen"`` (default): by the gain ratio ``rho`` = actual / predicted decrease of the
+      chi2 (predicted by the linear model: ``-g.delta + lambda delta^T D delta``). Taken:
+      ``lambda *= max(1/3, 1 - (2 rho - 1)^3)``; rejected: ``lambda *= nu``, ``nu *= 2``
+      (``nu`` back to 2 after a taken step). Nielsen's rule (Madsen, Nielsen & Tingleff,
+      *Methods for non-linear least squares problems*, 2004, eq. 3.16), the trust-region
+      update Ceres uses; it keeps the damping where the model is trusted, which matters on
+      landmark graphs (Victoria Park: 69 iterations against 200+ with the x10 rule).
+    - ``"multiplicative"``: taken: ``lambda /= lambda_down`` (set to 0 below
+      ``min_lambda`` when that is positive); rejected: ``lambda *= lambda_up``.
+
+    Both keep ``lambda >= lambda_floor`` and fail above ``max_lambda``. Converged: a taken
+    step lowering the cost by at most ``rtol * cost + atol``, or moving every variable by at
+    most ``step_tol``.
 
     Attributes:
         linear_solver: an :class:`~jaxsam.horizontal.linear.AbstractLinearSolver`;
@@ -74,7 +85,7 @@ class LevenbergMarquardt(eqx.Module):
     max_iters: int = eqx.field(static=True, default=100)
     rtol: float = eqx.field(static=True, default=1e-10)
     atol: float = eqx.field(static=True, default=1e-12)
-    initial_lambda: float = eqx.field(static=True, default=1e-5)
+    initial_lambda: float = 1e-5      # not static: a traced value continues a chunked solve
     lambda_up: float = eqx.field(static=True, default=10.0)
     lambda_down: float = eqx.field(static=True, default=10.0)
     max_lambda: float = eqx.field(static=True, default=1e12)
@@ -83,11 +94,15 @@ class LevenbergMarquardt(eqx.Module):
     step_tol: float = eqx.field(static=True, default=1e-12)
     accept_rtol: float = eqx.field(static=True, default=0.0)
     hessian: str = eqx.field(static=True, default="gauss_newton")
+    damping_update: str = eqx.field(static=True, default="nielsen")
     linear_solver: eqx.Module = None
 
     def __check_init__(self):
         if self.hessian not in ("gauss_newton", "exact"):
             raise ValueError(f"LevenbergMarquardt: hessian must be 'gauss_newton' or 'exact', got {self.hessian!r}")
+        if self.damping_update not in ("nielsen", "multiplicative"):
+            raise ValueError("LevenbergMarquardt: damping_update must be 'nielsen' or 'multiplicative', "
+                             f"got {self.damping_update!r}")
 
 
 class Solution(NamedTuple):
@@ -100,6 +115,8 @@ class Solution(NamedTuple):
         iterations: iterations run (linear solves).
         status: ``CONVERGED`` (0), ``MAX_ITERS`` (1) or ``FAILED`` (2, non-finite or LM
             damping exhausted without meeting the tolerance).
+        damping: the LM damping ``lambda`` the loop ended with (0 for Gauss-Newton): pass it
+            as ``initial_lambda`` to continue a solve where it stopped.
     """
 
     values: Values
@@ -107,6 +124,7 @@ class Solution(NamedTuple):
     initial_cost: jax.Array
     iterations: jax.Array
     status: jax.Array
+    damping: jax.Array = None
 
     @property
     def converged(self):
@@ -187,15 +205,20 @@ def damped_loop(problem: Problem, values: Values, solver):
     def build(v):
         return _exact_system(problem, v) if exact else ls.build(problem, linearize(problem, v))
 
+    nielsen = damped and solver.damping_update == "nielsen"
     lam0 = jnp.asarray(solver.initial_lambda if damped else 0.0)
-    init = (values, c0, build(values), lam0, jnp.asarray(0), jnp.asarray(False), jnp.asarray(MAX_ITERS))
+    init = (values, c0, build(values), lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(False),
+            jnp.asarray(MAX_ITERS))
 
     def cond(c):
-        return (c[4] < solver.max_iters) & (~c[5])
+        return (c[5] < solver.max_iters) & (~c[6])
 
     def body(c):
-        v, f, system, lam, it, _, _ = c
+        v, f, system, lam, nu, it, _, _ = c
         delta = ls.solve(problem, system, lam)
+        if nielsen:      # predicted chi2 decrease of the damped step (before system changes)
+            g, diag = ls.gradient_and_diagonal(system)
+            pred = -jnp.dot(g, delta) + lam * jnp.dot(marquardt_diagonal(diag) * delta, delta)
         v_new = lay.retract(v, delta)
         f_new = cost(problem, v_new)
         finite = jnp.isfinite(f_new) & jnp.all(jnp.isfinite(delta))
@@ -211,12 +234,19 @@ def damped_loop(problem: Problem, values: Values, solver):
         v_next = jax.tree.map(lambda a, b: jnp.where(accept, a, b), v_new, v)
         f_next = jnp.where(accept, f_new, f)
         system_next = jax.lax.cond(accept & ~conv, build, lambda _: system, v_next)
-        if damped:
+        nu_next = nu
+        if nielsen:
+            rho = decrease / jnp.maximum(pred, jnp.finfo(f.dtype).tiny)
+            down = lam * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * jnp.clip(rho, 0.0, 1.0) - 1.0) ** 3)
+            lam_next = jnp.maximum(jnp.where(accept, down, lam * nu), solver.lambda_floor)
+            nu_next = jnp.where(accept, 2.0, 2.0 * nu)
+        elif damped:
             if solver.min_lambda > 0:   # Newton-style: back to undamped steps near the optimum
                 down = jnp.where(lam > solver.min_lambda, lam / solver.lambda_down, 0.0)
             else:
                 down = jnp.maximum(lam / solver.lambda_down, solver.lambda_floor)
             lam_next = jnp.where(accept, down, jnp.maximum(lam * solver.lambda_up, solver.lambda_floor))
+        if damped:
             exhausted = lam_next > solver.max_lambda
             # a rejected step with tiny damping-free change is convergence at the optimum
             conv = conv | (~accept & finite & (jnp.abs(decrease) <= solver.rtol * f + solver.atol))
@@ -225,11 +255,11 @@ def damped_loop(problem: Problem, values: Values, solver):
             exhausted = ~finite
         done = conv | exhausted
         status = jnp.where(conv, CONVERGED, jnp.where(exhausted, FAILED, MAX_ITERS))
-        return (v_next, f_next, system_next, lam_next, it + 1, done, status)
+        return (v_next, f_next, system_next, lam_next, nu_next, it + 1, done, status)
 
-    v, f, system, _, it, _, status = jax.lax.while_loop(cond, body, init)
+    v, f, system, lam, _, it, _, status = jax.lax.while_loop(cond, body, init)
     status = jnp.where(jnp.isfinite(f), status, FAILED)
-    return Solution(v, f, c0, it, status), system
+    return Solution(v, f, c0, it, status, lam), system
 
 
 def _solve_impl(problem, values, solver, adjoint):

@@ -73,9 +73,9 @@ def test_damping_rules_reach_the_scipy_optimum(loop, rule):
 
 
 def test_chunked_solve_carries_the_damping(loop):
-    """Chunks of one iteration each reach the optimum in about as many iterations as one
-    solve (only Nielsen's ``nu`` restarts at a chunk). Before the damping carried over,
-    every chunk restarted at lambda = 1e-5, where this start's first steps are rejected, and
+    """Chunks of one iteration each reach the optimum in at most twice the iterations of one
+    solve (only Nielsen's ``nu`` restarts at a chunk, so runs of rejections grow slower). Before the damping carried over,
+    every chunk restarted at the initial lambda, where this start's first steps are rejected, and
     the chunked solve never got past them."""
     p, init, c_ref, _ = loop
     lm = LevenbergMarquardt(max_iters=200, linear_solver=DenseCholesky())
@@ -84,7 +84,7 @@ def test_chunked_solve_carries_the_damping(loop):
     chunked, _, _ = solve_chunked(p, init, lm, chunk_iters=1)
     assert int(chunked.status) == 0
     np.testing.assert_allclose(float(chunked.cost), c_ref, rtol=1e-9)
-    assert int(chunked.iterations) <= int(one.iterations) + 8
+    assert int(chunked.iterations) <= 2 * int(one.iterations)
 
 
 def test_unknown_damping_rule_is_named():

@@ -66,7 +66,10 @@ class LevenbergMarquardt(eqx.Module):
       (``nu`` back to 2 after a taken step). Nielsen's rule (Madsen, Nielsen & Tingleff,
       *Methods for non-linear least squares problems*, 2004, eq. 3.16), the trust-region
       update Ceres uses; it keeps the damping where the model is trusted, which matters on
-      landmark graphs (Victoria Park: 69 iterations against 200+ with the x10 rule).
+      landmark graphs: Victoria Park, from ``initial_lambda = 1e-8`` (the default), reaches
+      chi2 17588.7 in 118 iterations, where the x10 rule was still at ~25000 after 200.
+      The small start matters on badly conditioned pose graphs (M3500 from odometry: 9
+      iterations from 1e-8, 23 from 1e-5).
     - ``"multiplicative"``: taken: ``lambda /= lambda_down`` (set to 0 below
       ``min_lambda`` when that is positive); rejected: ``lambda *= lambda_up``.
 
@@ -85,7 +88,7 @@ class LevenbergMarquardt(eqx.Module):
     max_iters: int = eqx.field(static=True, default=100)
     rtol: float = eqx.field(static=True, default=1e-10)
     atol: float = eqx.field(static=True, default=1e-12)
-    initial_lambda: float = 1e-5      # not static: a traced value continues a chunked solve
+    initial_lambda: float = 1e-8      # not static: a traced value continues a chunked solve
     lambda_up: float = eqx.field(static=True, default=10.0)
     lambda_down: float = eqx.field(static=True, default=10.0)
     max_lambda: float = eqx.field(static=True, default=1e12)

@@ -18,8 +18,13 @@ variables. :class:`SparseCholesky` factors ``P H P^T = L L^T`` in pure JAX:
   ``(C, R)`` (sizes rounded up to a short geometric list, padding is an identity block).
   Per bucket, right-looking: gather the panels from a flat buffer, batched
   ``cholesky(A11)``, ``L21 = A21 L11^-T``, and scatter-add ``-L21 L21^T`` into the
-  ancestors' panels (static index maps). The forward and backward triangular solves run
-  the same schedule.
+  ancestors' panels (static index maps). The backward triangular solve runs the same
+  schedule in reverse.
+- **Bordered right-hand side**: the LM step factors ``[[P H P^T, g], [g^T, .]]``: ``g`` is
+  one more scalar row, last in the order, of every panel, so its row of ``L`` is
+  ``(L^-1 g)^T`` and the forward substitution comes out of the factorisation (no forward
+  sweep; one backward sweep per step). Other solves (``solve_rhs``, covariances) factor with
+  that row zero and run both sweeps.
 
 Cost per factorisation: ``sum_s (c^3/3 + r c^2 + r^2 c)`` flops over the supernodes (see
 :meth:`SparseCholesky.flops`), in ``~2 * height`` batched steps; memory ``sum_s (c + r) c``.

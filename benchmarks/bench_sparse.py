@@ -37,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import jaxsam  # noqa: E402,F401  (float64)
 import jax  # noqa: E402
 from g2o_files import DEFAULT, data_dir, run_gtsam  # noqa: E402
-from jaxsam.experiments.solve import _timed_compiled  # noqa: E402
+from jaxsam.datasets.g2o import timed_compiled as _timed_compiled  # noqa: E402
 from jaxsam.horizontal import BlockJacobiPCG, ChainSchur, LevenbergMarquardt, solve  # noqa: E402
 from jaxsam.horizontal.auto import choose_linear_solver, solver_costs  # noqa: E402
 from jaxsam.horizontal.linear import linearize  # noqa: E402

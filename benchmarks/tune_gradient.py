@@ -20,7 +20,7 @@ import jaxsam  # noqa: F401  (float64)
 from jaxsam.horizontal.csam import NoiseParams, joint_problem
 from jaxsam.horizontal.linear import DenseCholesky, linearize
 from jaxsam.horizontal.solver import LevenbergMarquardt, _solve
-from jaxsam.experiments.tune import _time
+from jaxsam.tuning.fit import time_call as _time
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
 from jaxsam.tuning import (csam_laplace_loss, csam_supervised_loss, default_solver, exact_hessian,
                            linear_logdet, log_noise, noise_from_log)

@@ -328,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
     name = argv[0]
     args = command_parser(name).parse_args(argv[1:])
     module = importlib.import_module(COMMANDS[name][0])
-    from .experiments._common import command_context
+    from .io.report import command_context
     from .log import configure
 
     configure(args.verbose - args.quiet)

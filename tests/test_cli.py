@@ -117,7 +117,7 @@ def test_metrics_envelope(tmp_path):
     import json
 
     import jaxsam
-    from jaxsam.experiments._common import command_context, write_metrics
+    from jaxsam.io.report import command_context, write_metrics
     args = argparse.Namespace(out=tmp_path, seed=3, quiet=0, verbose=0, _module="x")
     with command_context("demo", args):
         path = write_metrics(tmp_path, {"rmse": 0.25, "bad": float("nan")}, {"compile_s": 1.5, "run_s": 0.5})

@@ -15,7 +15,7 @@ from scipy import stats
 from jaxsam.horizontal.problem import Values, make_problem
 from jaxsam.horizontal import factors as F
 from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve
-from jaxsam.montecarlo.chi2 import anees_bounds, chi2_quantile
+from jaxsam.montecarlo.chi2 import anees_bounds, chi2_ppf, chi2_quantile
 from jaxsam.montecarlo.ekf import ekf_slam, kalman_predict, kalman_update
 from jaxsam.montecarlo.metrics import consistency_summary, pose_nees, point_nees
 from jaxsam.montecarlo.runner import monte_carlo, seed_share
@@ -37,6 +37,17 @@ def test_anees_bounds_match_scipy(n, d):
     lo, hi = anees_bounds(n, d)
     np.testing.assert_allclose([lo, hi], [stats.chi2.ppf(0.025, n * d) / n, stats.chi2.ppf(0.975, n * d) / n],
                                rtol=1e-10)
+
+
+def test_chi2_ppf_floats_and_arrays_match_scipy():
+    # the host-side quantile of the association gates and MR.CLAM's outlier gate
+    q = chi2_ppf(0.999, 2)
+    assert isinstance(q, float)
+    assert q == pytest.approx(stats.chi2.ppf(0.999, 2), rel=1e-12)  # 13.8155...
+    p, d = np.array([0.9, 0.99, 0.999]), np.array([[1], [3]])
+    np.testing.assert_allclose(chi2_ppf(p, d), stats.chi2.ppf(p, d), rtol=1e-10)
+    with pytest.raises(ValueError, match="0 < prob < 1"):
+        chi2_ppf(1.0, 2)
 
 
 def test_bounds_bad_input():

@@ -279,7 +279,7 @@ def test_ekf_innovation_nll_gradient_matches_fd():
 @pytest.mark.slow
 def test_ekf_loss_recovers_sigmas_from_3x_off():
     # issue 7 target: loss (c) recovers every sigma with a simulated truth within 15%
-    from jaxsam.experiments.tune import ekf_setup
+    from jaxsam.tuning.fit import ekf_setup
     from jaxsam.tuning import tune
 
     inputs, loss, true, init = ekf_setup(8, 30.0)

@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ._chi2 import chi2
+from ..montecarlo.chi2 import chi2_ppf
 
 from ..geometry import wrap_angle
 
@@ -60,7 +60,7 @@ def consistency_matrix(poses, covs, prob: float = 0.99):
         raise ValueError(f"consistency_matrix: prob must be in (0, 1), got {prob}")
     if poses.shape[0] == 0:
         return np.zeros((0, 0), bool), np.zeros((0, 0))
-    C, d2 = _consistency(poses, covs, float(chi2.ppf(prob, 3)))
+    C, d2 = _consistency(poses, covs, float(chi2_ppf(prob, 3)))
     return np.asarray(C), np.asarray(d2)
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ._chi2 import chi2
+from ..montecarlo.chi2 import chi2_ppf
 
 __all__ = ["individual_compatibility", "joint_nis", "nearest_neighbour", "jcbb", "Association"]
 
@@ -112,7 +112,7 @@ def nearest_neighbour(x, y, P, prob: float = 0.99) -> Association:
     pairing = -np.ones(n, int)
     if n and m:
         D = individual_compatibility(x, y, P)
-        gate = chi2.ppf(prob, d)
+        gate = chi2_ppf(prob, d)
         used = np.zeros(m, bool)
         for flat in np.argsort(D, axis=None, kind="stable"):
             i, j = divmod(int(flat), m)
@@ -142,9 +142,9 @@ def jcbb(x, y, P, prob: float = 0.99, max_nodes: int = 200_000) -> Association:
     if n == 0 or m == 0:
         return Association(-np.ones(n, int), 0.0, 0)
     D = individual_compatibility(x, y, P)
-    gate1 = chi2.ppf(prob, d)
+    gate1 = chi2_ppf(prob, d)
     cands = [np.nonzero(D[i] <= gate1)[0][np.argsort(D[i][D[i] <= gate1])].tolist() for i in range(n)]
-    gates = [0.0] + [chi2.ppf(prob, d * k) for k in range(1, n + 1)]
+    gates = [0.0] + [chi2_ppf(prob, d * k) for k in range(1, n + 1)]
     best = {"pairs": [], "nis": 0.0}
     nodes = [0]
 

@@ -35,6 +35,7 @@ from ..horizontal.observation import cartesian_observation, observation_covarian
 from ..horizontal.problem import Values, make_problem
 from ..horizontal.variables import Point2, Pose2
 from ..horizontal.solver import LevenbergMarquardt, solve
+from ..montecarlo.chi2 import chi2_ppf
 from . import rendezvous as rdv
 from .consistency import maximum_clique
 from .jcbb import jcbb, nearest_neighbour
@@ -305,9 +306,8 @@ def duplicate_pairs(points, cov, in_use, coseen, prob: float = 0.999):
     ``S_ii + S_jj - S_ij - S_ji`` and they were never seen in one scan (``coseen``); each
     landmark takes part in at most one pair per call. Returns ``[(keep, drop), ...]``.
     """
-    from ._chi2 import chi2
     ids = np.nonzero(in_use)[0]
-    gate = chi2.ppf(prob, 2)
+    gate = chi2_ppf(prob, 2)
     cand = []
     for a_, i in enumerate(ids):
         for j in ids[a_ + 1:]:
@@ -387,7 +387,7 @@ def _candidate_cov_and_gate(cfg, data, problem, values, noise, prob):
     x4 = _np(values.poses)[ids]
     d2 = _np(rdv.rendezvous_innovations(x4, blk, _np(data.cand_range), _np(data.cand_bearing),
                                         noise.sigma_r, noise.sigma_beta))
-    return d2, (d2 <= rdv.chi2_gate(prob, 2)) & _np(data.cand_valid).astype(bool)
+    return d2, (d2 <= chi2_ppf(prob, 2)) & _np(data.cand_valid).astype(bool)
 
 
 def _cross_associate(cfg, problem, values, subs, method, prob):

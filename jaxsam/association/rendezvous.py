@@ -23,7 +23,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ._chi2 import chi2
+from ..montecarlo.chi2 import chi2_ppf
 
 from ..horizontal.csam import anchor_from_rendezvous
 from ..horizontal.observation import cartesian_observation, observation_covariance, observe_rendezvous
@@ -96,11 +96,6 @@ def rendezvous_innovations(x4, cov12, rng, bearing, sigma_r, sigma_beta):
         jnp.asarray(x4), jnp.asarray(cov12), jnp.asarray(rng), jnp.asarray(bearing), sigma_r, sigma_beta)
 
 
-def chi2_gate(prob: float, dof: int) -> float:
-    """The ``chi2_dof(prob)`` quantile."""
-    return float(chi2.ppf(prob, dof))
-
-
 def _anchor_diff(xpi, xpj, xqi, xqj, zpi, zqi, zpj, zqj):
     from ..geometry import wrap_angle
     ai = anchor_from_rendezvous(xpi, xqi, zpi, zqi)
@@ -168,5 +163,5 @@ def pairwise_rendezvous_consistency(xp, cov_p, xq, cov_q, rp, bp, rq, bq, sigma_
     d2 = np.asarray(_all_pairs(jnp.asarray(pad(xp)), jnp.asarray(cp), jnp.asarray(pad(xq)), jnp.asarray(cq),
                                zp, Rp, zq, Rq))[:n, :n]
     d2 = 0.5 * (d2 + d2.T)
-    C = (d2 <= chi2.ppf(prob, 3)) | np.eye(n, dtype=bool)
+    C = (d2 <= chi2_ppf(prob, 3)) | np.eye(n, dtype=bool)
     return C, d2

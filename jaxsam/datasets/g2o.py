@@ -3,17 +3,86 @@
 The library side of ``jaxsam solve`` (:mod:`jaxsam.experiments.solve` parses arguments and
 writes files): :func:`solve_graph`, :func:`solve_chunked` (interruptible long solves),
 :func:`solve_graphs` and :func:`structure_difference` (batches), :func:`timed_compiled`
-(ahead-of-time compile timed apart from the run).
+(ahead-of-time compile timed apart from the run), :func:`read_graph` (a g2o file, its
+warnings as notes on stderr), :func:`check_outputs` (every output checked before any work),
+:class:`ChunkProgress` (stderr lines of a chunked solve).
 """
 
 from __future__ import annotations
 
+import sys
 import time
+import warnings
+from pathlib import Path
 
 import numpy as np
 
 __all__ = ["solve_graph", "solve_chunked", "solve_graphs", "structure_difference",
-           "timed_compiled", "solution_report"]
+           "timed_compiled", "solution_report", "read_graph", "check_outputs", "ChunkProgress"]
+
+
+def read_graph(path, missing_vertices: str = "error", init: str | None = None):
+    """:func:`jaxsam.io.read_g2o` of ``path``, its warnings printed to stderr as
+    ``jaxsam solve: note: ...``.
+
+    Raises:
+        ValueError: the file has no vertices or no edges (nothing to solve).
+    """
+    from ..io import read_g2o
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        g = read_g2o(path, missing_vertices=missing_vertices, init=init)
+    for w in caught:
+        print(f"jaxsam solve: note: {w.message}", file=sys.stderr)
+    if g.problem.num_variables == 0 or not g.problem.groups:
+        raise ValueError(f"{path}: nothing to solve (no vertices or no edges)")
+    return g
+
+
+def check_outputs(input=None, output=None, batch=None, out_dir=None, json=None) -> None:
+    """``jaxsam solve``'s arguments checked, and every output path checked writable, before
+    any work (nothing is written): one ``input`` with ``output``, or a ``batch`` of files
+    with ``out_dir``; ``json`` the report.
+
+    Raises:
+        ValueError: inconsistent arguments; OutputError: an output that cannot be written.
+    """
+    from ..io.atomic import check_folder_writable, check_writable
+
+    if batch and (input or output):
+        raise ValueError("give either IN.g2o [-o OUT.g2o] or --batch FILES (with --out-dir)")
+    if not batch and not input:
+        raise ValueError("no input file (give IN.g2o, or --batch FILES)")
+    if not batch and out_dir:
+        raise ValueError("--out-dir is for --batch; use -o OUT.g2o for one file")
+    outs = [p for p in (output, json) if p]
+    if len(outs) == 2 and Path(outs[0]).resolve() == Path(outs[1]).resolve():
+        raise ValueError(f"-o and --json name the same file {outs[0]}")
+    for p in outs:
+        check_writable(p)
+    if out_dir:
+        names = [Path(p).name for p in batch]
+        if len(set(names)) != len(names):
+            raise ValueError("--out-dir: two inputs have the same file name; outputs would "
+                             "overwrite each other")
+        check_folder_writable(out_dir, "--out-dir")
+
+
+class ChunkProgress:
+    """``progress`` callback of :func:`solve_chunked`: the compile time once on stderr, then
+    a line per chunk at most every ``every`` s."""
+
+    def __init__(self, every: float = 2.0, prefix: str = "jaxsam solve"):
+        self.every, self.prefix, self.last = every, prefix, 0.0
+
+    def __call__(self, stage, iterations, cost, elapsed) -> None:
+        if stage == "compiled":
+            print(f"{self.prefix}: compiled in {elapsed:.2f} s", file=sys.stderr, flush=True)
+        elif elapsed - self.last >= self.every:
+            self.last = elapsed
+            print(f"{self.prefix}: {iterations} iterations, chi2 {cost:.9g}, {elapsed:.1f} s",
+                  file=sys.stderr, flush=True)
 
 
 def timed_compiled(fn, *args, repeat: int = 1, warmup: bool = True):

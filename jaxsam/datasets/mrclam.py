@@ -45,10 +45,11 @@ __all__ = ["MrclamDataset", "MrclamRobot", "MrclamError", "load_mrclam", "read_t
            "prepare", "rendezvous_rows", "team_measurements", "estimate_noise", "scaled_noise",
            "ate_aligned", "landmark_rmse", "lm_solver", "solve_timed", "solve_gated",
            "local_poses", "world_poses", "points_of", "ekf_slam", "ekf_slam_montecarlo",
-           "ekf_pad", "mc_ekf_pad", "noise_from_residuals", "linked_robots", "CHI2_2_999",
-           "MAX_KEYFRAMES"]
+           "ekf_pad", "mc_ekf_pad", "noise_from_residuals", "linked_robots", "GATE_PROB",
+           "MAX_KEYFRAMES", "ESTIMATORS", "Estimates", "run_estimators"]
 
-CHI2_2_999 = 13.815510557964274  # 0.999 quantile of chi2 with 2 dof
+#: Outlier gate of :func:`solve_gated` and the gated EKF: the chi2(2) quantile at this probability.
+GATE_PROB = 0.999
 MAX_KEYFRAMES = 200_000  # prepare() refuses more keyframes than this (all robots together)
 
 
@@ -515,12 +516,18 @@ def solve_timed(problem, values, solver):
 
 
 def solve_gated(meas, noise, robots, solver, *, poses_local=None, anchors0=None, lm_weight=None,
-                 rdv_weight=None, gate=CHI2_2_999, passes=2, rebuild=None, pad=None, rdv_sigmas=None):
+                 rdv_weight=None, gate=None, passes=2, rebuild=None, pad=None, rdv_sigmas=None):
     """Solve, mask chi2 outliers, solve again; returns (tp, solution, lm_w, rdv_w, seconds, meas).
+
+    ``gate``: rows with chi2 above it are masked (default the chi2(2) quantile at
+    :data:`GATE_PROB`, :func:`jaxsam.montecarlo.chi2.chi2_ppf`).
 
     ``pad``: optional static structure (see :func:`pad_problem`) so that problems of several
     robots share one compiled solve.
     """
+    from ..montecarlo.chi2 import chi2_ppf
+
+    gate = chi2_ppf(GATE_PROB, 2) if gate is None else gate
     t_total = c_total = 0.0
     tp = _padded(team_problem(meas, noise, robots, lm_weight=lm_weight, rdv_weight=rdv_weight,
                               poses_local=poses_local, anchors0=anchors0, rdv_sigmas=rdv_sigmas), pad)
@@ -578,3 +585,6 @@ def world_poses(tp, sol):
 
 
 _log = log   # the old name
+
+
+from ._mrclam_estimators import ESTIMATORS, Estimates, run_estimators  # noqa: E402  (uses the functions above)

@@ -26,7 +26,8 @@ import warnings
 
 import numpy as np
 
-from ._common import Timer, log, out_dir, save_figure, write_metrics
+from ..log import progress
+from ..io.report import Timer, log, out_dir, save_figure, write_metrics
 
 
 def add_arguments(parser):
@@ -79,7 +80,7 @@ def run(args) -> int:
     keep = None
     timings = {"submaps_s": 0.0, "joint_s": 0.0, "oracle_s": 0.0}
     all_rejected = None
-    for k in range(args.trials):
+    for k in progress(range(args.trials), desc="association: trials"):
         key = jax.random.PRNGKey(args.seed + k)
         r0 = args.rates[0]
         d0 = simulate_association(key, cfgs[r0], layouts[r0])
@@ -143,69 +144,17 @@ def run(args) -> int:
                                method=args.method, seed=args.seed))
     write_metrics(out, metrics)
 
-    rates = [e["outlier_rate"] for e in sweep]
+    from ..plotting.association import plot_association_sweep, plot_joint_map
+
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    for kk, lab in (("rendezvous_precision", "rendezvous precision"), ("rendezvous_recall", "rendezvous recall"),
-                    ("landmark_association_f1", "landmark association F1"), ("cross_map_f1", "cross-map merge F1")):
-        ax[0].plot(rates, [e[kk] for e in sweep], "o-", label=lab)
-    ax[0].axhline(0.95, color="gray", lw=0.8, ls="--")
-    ax[0].set_xlabel("spurious rendezvous share")
-    ax[0].set_ylim(0, 1.05)
-    ax[0].legend(loc="lower left", fontsize=8)
-    ax[0].set_title("association quality")
-    ax[1].plot(rates, [e["joint_map_rmse"] for e in sweep], "o-", label="estimated association")
-    ax[1].plot(rates, [e["joint_map_rmse_oracle"] for e in sweep], "s--", label="true association (oracle)")
-    top = np.nanmax([e["joint_map_rmse"] for e in sweep] + [e["joint_map_rmse_oracle"] for e in sweep])
-    if np.isfinite(top):
-        ax[1].set_ylim(0, 1.3 * top)
-    ax[1].set_xlabel("spurious rendezvous share")
-    ax[1].set_ylabel("joint map landmark RMSE (m)")
-    ax[1].legend(fontsize=8)
-    ax[1].set_title("joint map accuracy")
+    plot_association_sweep(ax, sweep)
     fig.tight_layout()
     save_figure(fig, out / "association_sweep.png")
     plt.close(fig)
-
     if keep is not None:
         r, res, d = keep
         fig, ax = plt.subplots(figsize=(6.5, 5.5))
-        L = np.asarray(layouts[r].base.landmarks)
-        ax.plot(L[:, 0], L[:, 1], "k+", ms=10, label="true landmarks")
-        tw = np.asarray(d.base.truth_world)
-        ax.plot(tw[0, :, 0], tw[0, :, 1], color="C0", lw=0.6, alpha=0.4)
-        ax.plot(tw[1, :, 0], tw[1, :, 1], color="C1", lw=0.6, alpha=0.4)
-        if res.aligned:
-            T = base.num_steps
-            Ms = res.submaps[0].in_use.size
-            poses = np.asarray(res.values.poses)
-            pts = np.asarray(res.values.points)
-            from ..geometry import compose
-            xq = np.asarray(compose(res.values.poses[2 * T + 1][None], res.values.poses[T:2 * T]))
-            ax.plot(poses[:T, 0], poses[:T, 1], color="C0", label="P (joint)")
-            ax.plot(xq[:, 0], xq[:, 1], color="C1", label="Q (joint, via anchor)")
-            usedP = res.submaps[0].in_use
-            merged_into = set(res.merge[res.merge >= 0].tolist())
-            mP = np.array([s in merged_into for s in range(Ms)])
-            ax.plot(pts[:Ms][usedP & ~mP, 0], pts[:Ms][usedP & ~mP, 1], "o", mfc="none", color="C0", label="P landmarks")
-            ax.plot(pts[:Ms][mP, 0], pts[:Ms][mP, 1], "o", color="C2", label="merged P+Q landmarks")
-            qs = res.submaps[1].in_use & (res.merge < 0)
-            ax.plot(pts[Ms:][qs, 0], pts[Ms:][qs, 1], "s", mfc="none", color="C1", label="Q-only landmarks")
-            o = np.asarray(d.cand_vehicle)
-            tt = np.clip(np.asarray(d.cand_time), 0, T - 1)
-            for c in range(o.size):
-                if not bool(d.cand_valid[c]):
-                    continue
-                a = poses[tt[c]] if o[c] == 0 else xq[tt[c]]
-                b = xq[tt[c]] if o[c] == 0 else poses[tt[c]]
-                ax.plot([a[0], b[0]], [a[1], b[1]], color="g" if res.accepted[c] else "r",
-                        lw=0.8, ls="-" if res.accepted[c] else ":")
-            ax.plot([], [], "g-", lw=0.8, label="accepted rendezvous")
-            ax.plot([], [], "r:", lw=0.8, label="rejected candidates")
-        ax.set_aspect("equal")
-        ax.set_xlabel("x (m), P's frame")
-        ax.set_ylabel("y (m)")
-        ax.set_title(f"joint map, spurious share {r:.2f}")
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+        plot_joint_map(ax, res, d, layouts[r].base.landmarks, base.num_steps, f"joint map, spurious share {r:.2f}")
         save_figure(fig, out / "association_map.png")
         plt.close(fig)
     log(f"wrote {out / 'metrics.json'}; targets: {targets}")

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import log, out_dir, save_figure, write_metrics
+from ..io.report import log, out_dir, save_figure, write_metrics
 
 
 def add_arguments(parser):
@@ -81,27 +81,6 @@ def _scenario(args):
     return make_scenario(args.scenario, **kw)
 
 
-def _rate(res, n):
-    if res.runs_timed > 0 and res.seconds > 0:
-        return res.runs_timed / res.seconds, "timed batches after the first (compile excluded)"
-    return n / res.compile_seconds, "single batch: includes compile"
-
-
-def _common_metrics(res, s, rate, how) -> dict:
-    """``metrics.json`` entries every estimator has (``s``: :func:`consistency_summary`)."""
-    return dict(
-        anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
-        fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
-        anees_pose_max=float(np.max(s["anees_pose"])),
-        anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
-        fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
-        ate=float(np.mean(res["ate"])), rpe_trans=float(np.mean(res["rpe_trans"])),
-        rpe_rot=float(np.mean(res["rpe_rot"])), runs_per_s=rate, runs_per_s_note=how,
-        compile_seconds=res.compile_seconds, seconds=res.seconds,
-        sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
-        rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
-
-
 def run(args) -> int:
     from ..montecarlo.runner import configure_cpu, init_distributed
     cpu_note = configure_cpu(args.cpu_devices, single_thread=not args.xla_threads)
@@ -115,7 +94,7 @@ def run(args) -> int:
     import jaxsam  # noqa: F401
     from ..montecarlo.chi2 import anees_bounds
     from ..montecarlo.estimators import make_trial_fn
-    from ..montecarlo.metrics import consistency_summary, fraction_inside
+    from ..montecarlo.metrics import consistency_summary, estimator_metrics, fraction_inside
     from ..montecarlo.runner import monte_carlo
     from ..montecarlo.sam import default_linear_solver, epoch_grid, make_sam_every_epoch_fn
 
@@ -135,15 +114,14 @@ def run(args) -> int:
     for est in ("ekf", "fej"):
         res = monte_carlo(make_trial_fn(sc, est), key, args.runs, batch_per_device=args.batch,
                           chunk=args.chunk if args.chunk > 0 else None, progress=not args.no_progress, desc=est)
-        rate, how = _rate(res, args.runs)
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results[est] = (res, s)
         nis = float(np.sum(res["nis"]) / max(np.sum(res["nis_dof"]), 1))
-        metrics[est] = dict(_common_metrics(res, s, rate, how), nis_per_dof=nis,
+        metrics[est] = dict(estimator_metrics(res, s), nis_per_dof=nis,
                             num_runs=args.runs, steps_evaluated=K - 1)
         log(f"{est}: ANEES pose final {s['anees_pose_final']:.2f} (95% bounds {s['bounds_pose'][0]:.2f}-"
             f"{s['bounds_pose'][1]:.2f}), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% of steps, "
-            f"ATE {metrics[est]['ate']:.3f} m, {rate:.1f} runs/s")
+            f"ATE {metrics[est]['ate']:.3f} m, {metrics[est]['runs_per_s']:.1f} runs/s")
 
     every_mode = args.sam_mode == "every"
     n_sam = (args.runs if every_mode else min(args.runs, 50)) if args.sam_runs is None else args.sam_runs
@@ -162,12 +140,12 @@ def run(args) -> int:
             res = monte_carlo(make_trial_fn(sc, "sam", epochs=epochs, linear_solver=ls), key, n_sam,
                               batch_per_device=min(args.sam_batch, n_sam), chunk=1, progress=not args.no_progress,
                               desc="sam")
-        rate, how = _rate(res, n_sam)
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         results["sam"] = (res, s)
+        em = estimator_metrics(res, s)
         metrics["sam"] = dict(
-            _common_metrics(res, s, rate, how), ate_smoothed=float(np.mean(res["ate_smoothed"])),
-            solves_per_s=rate * len(epochs), num_runs=n_sam,
+            em, ate_smoothed=float(np.mean(res["ate_smoothed"])), solves_per_s=em["runs_per_s"] * len(epochs),
+            num_runs=n_sam,
             epochs_evaluated=int(len(epochs)), num_epochs=int(K - 1), epoch_list=epochs,
             epochs_note="epochs 1..K-1 estimated (epoch 0 is the known first pose, as for the filters)",
             steps_evaluated=int(len(epochs)), sam_every=int(every), mode=args.sam_mode,
@@ -177,7 +155,7 @@ def run(args) -> int:
             converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])))
         log(f"sam: ANEES pose final {s['anees_pose_final']:.2f} (bounds {s['bounds_pose'][0]:.2f}-"
             f"{s['bounds_pose'][1]:.2f}, {n_sam} runs), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% "
-            f"of {len(epochs)} epochs, ATE {metrics['sam']['ate']:.3f} m, {rate:.2f} runs/s")
+            f"of {len(epochs)} epochs, ATE {metrics['sam']['ate']:.3f} m, {metrics['sam']['runs_per_s']:.2f} runs/s")
         # the filters at the same epochs and with SAM's number of runs, for a like-for-like view
         lo_s, hi_s = anees_bounds(n_sam, 3)
         for est in ("ekf", "fej"):
@@ -192,62 +170,20 @@ def run(args) -> int:
     if jax.process_index() != 0:
         return 0
 
-    colors = dict(ekf="tab:red", fej="tab:blue", sam="tab:green")
-    labels = dict(ekf="EKF", fej="FEJ-EKF", sam="SAM (data up to k)")
+    from ..plotting.consistency import plot_anees, plot_heading, plot_scenario
+
+    times = {est: (t_filter if est != "sam" else epochs * L.dt) for est in results}
     for kind, dof, fname in (("pose", 3, "nees_pose.png"), ("landmarks", 2, "nees_landmarks.png")):
         fig, ax = plt.subplots(figsize=(8, 4.5))
-        for est, (res, s) in results.items():
-            a = s[f"anees_{kind}"]
-            t = t_filter if est != "sam" else epochs * L.dt
-            if est == "sam":
-                ax.plot(t, a, "o-" if len(t) < 80 else "-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs",
-                        ms=5)
-            else:
-                ax.plot(t, a, "-", color=colors[est], label=f"{labels[est]}, {s['num_runs']} runs", lw=1.2)
-        shown = set()
-        for est, (res, s) in results.items():
-            n = s["num_runs"]
-            if n in shown:
-                continue
-            shown.add(n)
-            lo, hi = s[f"bounds_{kind}"]
-            ls_ = "--" if est != "sam" else ":"
-            ax.axhline(hi, color="k", ls=ls_, lw=0.8, label=f"95% bounds, {n} runs")
-            ax.axhline(lo, color="k", ls=ls_, lw=0.8)
-        ax.axhline(dof, color="0.5", lw=0.6)
-        ax.set_yscale("log")
-        ax.set_xlabel("time (s)")
-        ax.set_ylabel(f"ANEES {kind} ({dof} dof)")
-        ax.set_title(f"{sc.name}: {kind} ANEES over time")
-        ax.legend(fontsize=8, loc="upper left")
-        ax.grid(alpha=0.3, which="both")
+        plot_anees(ax, results, times, kind, dof, f"{sc.name}: {kind} ANEES over time")
         save_figure(fig, out / fname)
         plt.close(fig)
-
     fig, ax = plt.subplots(figsize=(8, 4.5))
-    for est, (res, s) in results.items():
-        t = t_filter if est != "sam" else epochs * L.dt
-        sig = np.rad2deg(np.mean(res["sigma_heading"], 0))
-        err = np.rad2deg(np.sqrt(np.mean(res["heading_err"] ** 2, 0)))
-        mk = "o" if est == "sam" and len(t) < 80 else None
-        ax.plot(t, sig, "-", color=colors[est], marker=mk, label=f"{labels[est]}: reported sigma")
-        ax.plot(t, err, ":", color=colors[est], marker=mk, label=f"{labels[est]}: RMS error")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("heading (deg)")
-    ax.set_title(f"{sc.name}: heading uncertainty vs actual error")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    plot_heading(ax, results, times, f"{sc.name}: heading uncertainty vs actual error")
     save_figure(fig, out / "heading.png")
     plt.close(fig)
-
     fig, ax = plt.subplots(figsize=(6, 5))
-    tr = np.asarray(sc.info["truth"])
-    ax.plot(tr[:, 0], tr[:, 1], "k-", lw=1, label="true path")
-    lm = np.asarray(sc.info["landmarks"])
-    ax.plot(lm[:, 0], lm[:, 1], "b^", ms=5, label="landmarks (observed)")
-    ax.set_aspect("equal")
-    ax.legend(fontsize=8)
-    ax.set_title(f"{sc.name}: {K} epochs, {L.num_landmarks} landmarks")
+    plot_scenario(ax, sc.info["truth"], sc.info["landmarks"], f"{sc.name}: {K} epochs, {L.num_landmarks} landmarks")
     save_figure(fig, out / "scenario.png")
     plt.close(fig)
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import Timer, log, out_dir, save_figure, write_metrics
+from ..io.report import Timer, log, out_dir, save_figure, write_metrics
 
 KINDS = ("motion", "landmarks_P", "landmarks_Q", "rendezvous")
 
@@ -76,10 +76,8 @@ def run(args) -> int:
     import matplotlib.pyplot as plt
 
     import jaxsam  # noqa: F401  (float64)
-    from ..geometry import compose, inverse, transform_point
     from ..horizontal import marginal_covariances, solve
-    from ..montecarlo.metrics import align_se2, chi2_per_dof_bounds
-    from ..plotting import plot_map
+    from ..montecarlo.metrics import chi2_per_dof_bounds
     from ..simulation.two_vehicles import Scenario, make_layout, simulate
 
     if args.seeds < 1:
@@ -119,8 +117,6 @@ def run(args) -> int:
     poses = np.asarray(s.values.poses)
     aP, aQ = cp.anchors
     anchor_q = poses[aQ]
-    xq_world = np.asarray(compose(anchor_q[None], poses[T:2 * T]))
-    truth = np.asarray(data.truth_world)
     lm_truth = np.asarray(layout.landmarks)
     anchor_err = np.asarray(anchor_q) - np.asarray(data.start_Q)
     pc, lc = marginal_covariances(cp.problem, s.values, poses=np.arange(2 * T + 2), points=np.arange(cp.problem.num_points))
@@ -146,43 +142,19 @@ def run(args) -> int:
         "num_poses": 2 * T, "num_landmarks": int(cp.problem.num_points), "seed": args.seed,
     })
 
+    from ..plotting.csam import plot_csam_maps, plot_pose_errors
+
     state = {0: "bad slip late in the run" if not args.no_slip else "no slip", 1: "a calm run"}
+    titles = [f"UGV-{n}'s own map, {n}'s frame (paper Fig. {7 + v}: {state[v]});\n"
+              f"seed {args.seed}, aligned RMSE {rows[0][f'pose_rmse_{n}_alone']:.3f} m" for v, n in enumerate("PQ")]
+    titles.append(f"Joint map after C-SAM, reference UGV-P (paper Fig. 5);\nlandmark RMSE "
+                  f"{metrics['landmark_rmse_joint']:.3f} m")
     fig, axes = plt.subplots(1, 3, figsize=(17, 5.6))
-    for v, (name, ax) in enumerate(zip("PQ", axes[:2])):
-        cpv, sv = alone[v]
-        pcv, lcv = marginal_covariances(cpv.problem, sv.values, poses=np.arange(T), points=np.arange(cpv.problem.num_points))
-        lm_local = np.asarray(transform_point(inverse(data.truth_world[v][0]), lm_truth[cpv.landmark_ids]))
-        plot_map(ax, [sv.values.poses], sv.values.points, lcv, [pcv],
-                 truth_trajectories=[data.truth_local[v]], truth_landmarks=lm_local,
-                 labels=[f"{name} alone"], colors=["tab:blue" if v == 0 else "tab:red"],
-                 title=f"UGV-{name}'s own map, {name}'s frame (paper Fig. {7 + v}: {state[v]});\n"
-                       f"seed {args.seed}, aligned RMSE {rows[0][f'pose_rmse_{name}_alone']:.3f} m")
-    plot_map(axes[2], [poses[:T], xq_world], s.values.points, lc,
-             [np.asarray(pc[:T]), None], truth_trajectories=[truth[0], truth[1]],
-             truth_landmarks=lm_truth, labels=["P (joint)", "Q (joint, via anchor)"],
-             title=f"Joint map after C-SAM, reference UGV-P (paper Fig. 5);\nlandmark RMSE "
-                   f"{metrics['landmark_rmse_joint']:.3f} m")
-    for t in layout.rdv_time:
-        axes[2].plot([poses[t, 0], xq_world[t, 0]], [poses[t, 1], xq_world[t, 1]], "g-", lw=0.8)
+    plot_csam_maps(axes, layout, data, alone, cp, s, titles, joint_covs=(pc, lc))
     save_figure(fig, out / "maps.png")
     plt.close(fig)
-
     fig, ax = plt.subplots(figsize=(8, 3.5))
-    tt = np.arange(T) * sc.dt
-    for v, name in enumerate("PQ"):
-        tl = np.asarray(data.truth_local[v])
-        for lab, xs, ls in (("alone", np.asarray(alone[v][1].values.poses), "--"), ("joint", poses[v * T:(v + 1) * T], "-")):
-            R, tr = align_se2(xs[:, :2], tl[:, :2])
-            e = np.hypot(*(xs[:, :2] @ np.asarray(R).T + np.asarray(tr) - tl[:, :2]).T)
-            ax.plot(tt, e, ls, color="tab:blue" if v == 0 else "tab:red", label=f"{name} {lab}")
-    if sc.slip_vehicle >= 0:
-        ax.axvspan(sc.slip_window[0] * T * sc.dt, sc.slip_window[1] * T * sc.dt, color="orange", alpha=0.2,
-                   label="bad slip (P)")
-    ax.set_xlabel("time [s]")
-    ax.set_ylabel("position error [m], own frame, aligned")
-    ax.set_title(f"seed {args.seed}")
-    ax.legend(fontsize=8)
-    ax.grid(True, lw=0.3)
+    plot_pose_errors(ax, sc, data, alone, s, f"seed {args.seed}")
     save_figure(fig, out / "pose_errors.png")
     plt.close(fig)
 

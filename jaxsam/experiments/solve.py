@@ -29,15 +29,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import warnings
 from pathlib import Path
 
-from ..datasets.g2o import (solution_report as _result, solve_chunked, solve_graph,  # noqa: F401
-                             solve_graphs, structure_difference, timed_compiled as _timed_compiled)
+from ..datasets.g2o import (ChunkProgress, check_outputs, read_graph, solution_report as _result,  # noqa: F401
+                             solve_chunked, solve_graph, solve_graphs, structure_difference)
 from ..horizontal.auto import LINEAR_SOLVERS, make_solver  # noqa: F401  (re-exported)
-from ._common import write_metrics
+from ..io.report import write_metrics
 
 __all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "solve_chunked",
            "structure_difference", "make_solver"]
@@ -91,62 +89,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", metavar="REPORT", help="also write the report as JSON here")
 
 
-# ---------------------------------------------------------------------------------------
-
-def _read(path, args):
-    from ..io import read_g2o
-
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        g = read_g2o(path, missing_vertices=args.missing_vertices, init=args.init)
-    for w in caught:
-        print(f"jaxsam solve: note: {w.message}", file=sys.stderr)
-    if g.problem.num_variables == 0 or not g.problem.groups:
-        raise ValueError(f"{path}: nothing to solve (no vertices or no edges)")
-    return g
-
-
-def _check_outputs(args) -> None:
-    """Every output path checked writable before any work (nothing is written yet)."""
-    from ..io.atomic import OutputError, check_writable
-
-    if args.batch and (args.input or args.output):
-        raise ValueError("give either IN.g2o [-o OUT.g2o] or --batch FILES (with --out-dir)")
-    if not args.batch and not args.input:
-        raise ValueError("no input file (give IN.g2o, or --batch FILES)")
-    if not args.batch and args.out_dir:
-        raise ValueError("--out-dir is for --batch; use -o OUT.g2o for one file")
-    outs = [p for p in (args.output, args.json) if p]
-    if len(outs) == 2 and Path(outs[0]).resolve() == Path(outs[1]).resolve():
-        raise ValueError(f"-o and --json name the same file {outs[0]}")
-    for p in outs:
-        check_writable(p)
-    if args.out_dir:
-        d = Path(args.out_dir)
-        if d.exists() and not d.is_dir():
-            raise OutputError(f"--out-dir {d}: exists and is not a folder")
-        names = [Path(p).name for p in args.batch]
-        if len(set(names)) != len(names):
-            raise ValueError("--out-dir: two inputs have the same file name; outputs would "
-                             "overwrite each other")
-        up = next(q for q in [d, *d.resolve().parents] if q.exists())
-        if not os.access(up, os.W_OK | os.X_OK):
-            raise OutputError(f"--out-dir {d}: {up} is not writable")
-
-
-def _progress(stage, iterations, cost, elapsed):
-    """stderr: the compile time once, then a line per chunk at most every 2 s."""
-    if stage == "compiled":
-        print(f"jaxsam solve: compiled in {elapsed:.2f} s", file=sys.stderr, flush=True)
-    elif elapsed - _progress.last >= 2.0:
-        _progress.last = elapsed
-        print(f"jaxsam solve: {iterations} iterations, chi2 {cost:.9g}, {elapsed:.1f} s",
-              file=sys.stderr, flush=True)
-
-
-_progress.last = 0.0
-
-
 def _exit_code(results) -> int:
     from ..cli import EXIT_NOT_CONVERGED, EXIT_SOLVE_FAILED
 
@@ -158,9 +100,9 @@ def run(args) -> int:
     from ..horizontal import Values
     from ..io import write_g2o
 
-    _check_outputs(args)
+    check_outputs(args.input, args.output, args.batch, args.out_dir, args.json)
     if args.batch:
-        graphs = [_read(p, args) for p in args.batch]
+        graphs = [read_graph(p, args.missing_vertices, args.init) for p in args.batch]
         solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem)
         print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
               f"{graphs[0].num_points} points each; method {args.method}", file=sys.stderr)
@@ -178,13 +120,13 @@ def run(args) -> int:
                     r["output"] = str(out)
         results = files
     else:
-        g = _read(args.input, args)
+        g = read_graph(args.input, args.missing_vertices, args.init)
         solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem)
         print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
               f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
               file=sys.stderr)
         sol, compile_s, solve_s = solve_chunked(g.problem, g.values, solver, args.chunk_iters,
-                                                progress=_progress)
+                                                progress=ChunkProgress())
         report = {"file": g.path, "method": args.method,
                   "linear_solver": type(solver.linear_solver).__name__,
                   **_result(sol), "compile_s": compile_s, "solve_s": solve_s}

@@ -36,12 +36,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import grids as G
-from ..geometry import compose, wrap_angle
+from ..geometry import compose
 from ..plotting import traversability as PT
 from ..simulation import traversability as ST
 from ..simulation.road_csam import ROAD_SENSOR, simulate_csam
 from ..log import progress
-from ._common import Timer, log, out_dir, save_figure, write_metrics
+from ..io.report import Timer, log, out_dir, save_figure, write_metrics
 
 SCENARIOS, SOURCES, EXTENT = ST.SCENARIOS, ST.SOURCES, ST.EXTENT
 
@@ -157,15 +157,8 @@ def run(args) -> int:
     rebuilt_grids = build(resolved_p["ekf"], ranges_p)
     rebuilt = merge(rebuilt_grids, spec, G.anchor_poses(rebuilt_grids, resolved_p["ekf"]), ms, tcfg)
     used = np.asarray(grids_p.anchor_index) >= 0
-    shift = np.asarray(anchors_after - anchors_before)[used]
-    true_anchor = np.asarray(true_p)[np.asarray(grids_p.anchor_index)[used]]
-    anchor_err = lambda a: float(np.sqrt(np.mean(np.sum((np.asarray(a)[used, :2] - true_anchor[:, :2]) ** 2, -1))))
     resolve = {
-        "anchor_steps_are_sam_poses": bool(np.all(np.isin(np.asarray(grids_p.anchor_index)[used], cs.sam_index))),
-        "anchor_shift_m_mean": float(np.mean(np.hypot(shift[:, 0], shift[:, 1]))),
-        "anchor_shift_m_max": float(np.max(np.hypot(shift[:, 0], shift[:, 1]))),
-        "anchor_shift_deg_max": float(np.degrees(np.max(np.abs(np.asarray(wrap_angle(shift[:, 2])))))),
-        "anchor_rmse_m_before": anchor_err(anchors_before), "anchor_rmse_m_after": anchor_err(anchors_after),
+        **G.anchor_shift(grids_p.anchor_index, anchors_before, anchors_after, true_p, cs.sam_index),
         "cells_changed_by_resolve": int(np.sum(np.asarray(before.classes) != np.asarray(maps["ekf"].classes))),
         "before": G.map_metrics(before.classes, truth_cls, observed),
         "after": {k: metrics_of["ekf"][k] for k in ("obstacle_precision", "obstacle_recall",
@@ -228,26 +221,10 @@ def run(args) -> int:
         for k in ("obstacle_precision", "obstacle_recall", "traversable_accuracy"):
             metrics[f"{k}_{src}"] = metrics_of[src][k]
 
-    boxes = PT.subgrid_polygons(anchors_after, spec)
-    truth_show = np.where(observed, truth_cls, G.UNKNOWN)
-    xlim = PT.data_xlim(observed | (np.asarray(shared.classes) != G.UNKNOWN), ms)
-    _save(PT.plot_class_maps([("ground truth (cells the lasers saw)", truth_show, None),
-               ("P's merged sub-grids at their re-solved C-SAM anchors (z, pitch: vertical EKF)",
-                maps["ekf"].classes, boxes, maps["ekf"].features),
-               ("P with flat-ground poses (level vehicle)", maps["flat"].classes, None),
-               ("P with IMU-only pitch", maps["imu"].classes, None)], ms, xlim), out / "maps.png")
-    e0 = cs.info["alignment_first_rendezvous_error_xy_m_psi_deg"]
-    e1 = cs.info["alignment_error_xy_m_psi_deg"]
-    _save(PT.plot_class_maps([("P's own map (vertical EKF, C-SAM)", maps["ekf"].classes, None),
-               (f"Q's sub-grids in P's frame through the joint C-SAM alignment and re-solved anchors "
-                f"(alignment error {e1[2]:+.2f} deg); agreement with P {float(agreement):.3f}",
-                shared.classes, PT.subgrid_polygons(anchors_q, spec)),
-               (f"before the joint solve: Q's own anchors, alignment from the first rendezvous "
-                f"(error {e0[2]:+.2f} deg); agreement {float(agreement0):.3f}",
-                shared0.classes, PT.subgrid_polygons(anchors_q0, spec))],
-              ms, xlim), out / "shared_map.png")
-    _save(PT.plot_height_map(maps["ekf"].z, ms, "Z layer (mean height, vertical-EKF poses)", xlim),
-          out / "z_layer.png")
+    figs = PT.traversability_figures(ms, spec, truth_cls, observed, maps, shared, shared0, anchors_after, anchors_q,
+                                     anchors_q0, cs.info, float(agreement), float(agreement0))
+    for name, fig in figs.items():
+        _save(fig, out / name)
     write_metrics(out, metrics)
     log(f"wrote {out / 'metrics.json'} and maps in {metrics['total_s']:.1f} s")
     return 0

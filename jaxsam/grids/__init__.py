@@ -16,6 +16,7 @@ from ._classify import (
     label_scans as label_scans,
 )
 from ._evaluation import (
+    anchor_shift as anchor_shift,
     map_metrics as map_metrics,
     observed_cells as observed_cells,
     split_merge_rate as split_merge_rate,
@@ -69,6 +70,7 @@ __all__ = [
     "label_scan",
     "label_scans",
     "map_metrics",
+    "anchor_shift",
     "observed_cells",
     "split_merge_rate",
     "MapSpec",

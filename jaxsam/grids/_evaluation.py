@@ -16,6 +16,28 @@ from ._maps import MapSpec
 from ._split_merge import SplitMergeConfig, split_and_merge_batch
 
 
+def anchor_shift(anchor_index, before, after, true_poses, sam_index=None) -> dict:
+    """How a re-solve moved the sub-grids: ``anchor_index`` ``(G,)`` (-1: unused slot), the
+    anchors' poses ``before`` and ``after`` ``(G, 3)``, the true poses ``(T, >=3)`` and the
+    SAM poses' steps ``sam_index``. Returns the mean and largest shift (m; deg for heading),
+    the anchors' RMS position error before and after (m), and whether every anchor step is
+    a SAM pose (None without ``sam_index``)."""
+    from ..geometry import wrap_angle
+
+    idx = np.asarray(anchor_index)
+    used = idx >= 0
+    shift = np.asarray(after - before)[used]
+    true_anchor = np.asarray(true_poses)[idx[used]]
+    rmse = lambda a: float(np.sqrt(np.mean(np.sum((np.asarray(a)[used, :2] - true_anchor[:, :2]) ** 2, -1))))  # noqa: E731
+    dist = np.hypot(shift[:, 0], shift[:, 1])
+    return {
+        "anchor_steps_are_sam_poses": None if sam_index is None else bool(np.all(np.isin(idx[used], sam_index))),
+        "anchor_shift_m_mean": float(np.mean(dist)), "anchor_shift_m_max": float(np.max(dist)),
+        "anchor_shift_deg_max": float(np.degrees(np.max(np.abs(np.asarray(wrap_angle(shift[:, 2])))))),
+        "anchor_rmse_m_before": rmse(before), "anchor_rmse_m_after": rmse(after),
+    }
+
+
 def observed_cells(points, valid, ms: MapSpec):
     """``(nx, ny)`` bool: map cells holding at least one valid point (``points``:
     ``(..., 3)`` world points, m; ``valid``: the matching ``(...)`` mask)."""

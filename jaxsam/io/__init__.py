@@ -5,6 +5,8 @@
 - :mod:`jaxsam.io.mrclam`: the UTIAS MR.CLAM multi-robot data sets (the loader lives in
   :mod:`jaxsam.datasets.mrclam`).
 - :mod:`jaxsam.io.atomic`: the one atomic file write of every output.
+- :mod:`jaxsam.io.report`: the ``metrics.json`` envelope of every command, atomic JSON and
+  PNG writes, output folders.
 - :mod:`jaxsam.io.errors`: the error types of the input layer.
 """
 

@@ -58,6 +58,23 @@ def check_writable(path) -> Path:
     return _resolve(path)
 
 
+def check_folder_writable(path, flag: str = "--out") -> Path:
+    """Check, before any work, that the output folder ``path`` could be created or written
+    (it may not exist yet: its nearest existing ancestor must be writable); ``flag`` names
+    the option in the message.
+
+    Raises:
+        OutputError: ``path`` exists and is not a folder, or it cannot be written.
+    """
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OutputError(f"{flag} {p}: exists and is not a folder")
+    up = next(q for q in [p, *p.resolve().parents] if q.exists())
+    if not os.access(up, os.W_OK | os.X_OK):
+        raise OutputError(f"{flag} {p}: {up} is not writable")
+    return p
+
+
 def atomic_write(path, data: Union[str, bytes, Callable[[str], None]], *,
                  encoding: str = "utf-8") -> Path:
     """Write ``data`` to ``path`` atomically; returns the real path written.

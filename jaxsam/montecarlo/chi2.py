@@ -10,15 +10,19 @@ Bailey et al. 2006).
 series ``(x/2)^(d/2) / Gamma(d/2 + 1)``) and polishes
 it by Newton steps on the regularised lower incomplete gamma function
 (``jax.scipy.special.gammainc``), carried out on ``log x`` so it stays positive.
+:func:`chi2_ppf` is the same quantile as Python floats, cached, for gates set outside jit
+(association, outlier masking): the one chi-square quantile of the package.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["chi2_quantile", "anees_bounds"]
+__all__ = ["chi2_quantile", "chi2_ppf", "anees_bounds"]
 
 
 def _normal_quantile(p):
@@ -52,6 +56,27 @@ def chi2_quantile(p, dof, newton_steps: int = 16):
 
     y, _ = jax.lax.scan(step, jnp.log(x0), None, length=newton_steps)
     return jnp.exp(y)
+
+
+@functools.lru_cache(maxsize=4096)
+def _ppf(prob: float, dof: float) -> float:
+    if not (0.0 < prob < 1.0 and dof > 0):
+        raise ValueError(f"chi-square quantile needs 0 < prob < 1 and dof > 0, got {prob}, {dof}")
+    return float(chi2_quantile(prob, dof))
+
+
+def chi2_ppf(prob, dof):
+    """:func:`chi2_quantile` outside jit (``scipy.stats.chi2.ppf``'s arguments): a float for
+    scalar ``prob`` and ``dof``, a NumPy array when they broadcast to one; scalar values are
+    cached.
+
+    Raises:
+        ValueError: ``prob`` not in (0, 1) or ``dof <= 0``.
+    """
+    p, d = np.broadcast_arrays(np.asarray(prob, float), np.asarray(dof, float))
+    if p.ndim == 0:
+        return _ppf(float(p), float(d))
+    return np.vectorize(_ppf)(p, d)
 
 
 def anees_bounds(num_runs: int, dof: int, level: float = 0.95):

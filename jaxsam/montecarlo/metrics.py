@@ -25,7 +25,7 @@ from .chi2 import anees_bounds
 
 __all__ = ["pose_error", "pose_nees", "point_nees", "ate", "rpe", "anees", "fraction_inside",
            "consistency_summary", "align_se2", "aligned_rmse", "relative_error", "chi2_by_group",
-           "chi2_per_dof_bounds"]
+           "chi2_per_dof_bounds", "estimator_metrics"]
 
 
 def pose_error(truth, est):
@@ -177,3 +177,28 @@ def chi2_per_dof_bounds(dof: int, num_problems: int = 1, level: float = 0.95):
     problems of ``dof`` degrees of freedom each)."""
     lo, hi = anees_bounds(int(num_problems), int(dof), level)
     return lo / dof, hi / dof
+
+
+def estimator_metrics(res, summary: dict) -> dict:
+    """The ``metrics.json`` entries of one estimator of ``jaxsam consistency``: from the
+    :class:`~jaxsam.montecarlo.runner.MonteCarloResult` ``res`` (fields ``ate``,
+    ``rpe_trans``, ``rpe_rot``, ``sigma_heading``, ``heading_err``) and its
+    :func:`consistency_summary`. ``runs_per_s`` counts the timed batches after the first
+    (compile excluded), or, with a single batch, that batch with its compile."""
+    s = summary
+    n = int(np.shape(res["ate"])[0])
+    if res.runs_timed > 0 and res.seconds > 0:
+        rate, how = res.runs_timed / res.seconds, "timed batches after the first (compile excluded)"
+    else:
+        rate, how = n / res.compile_seconds, "single batch: includes compile"
+    return dict(
+        anees_pose_final=s["anees_pose_final"], fraction_of_steps_inside_bounds=s["fraction_of_steps_inside_bounds"],
+        fraction_of_steps_above_upper=s["fraction_of_steps_above_upper"], bounds_pose=s["bounds_pose"],
+        anees_pose_max=float(np.max(s["anees_pose"])),
+        anees_landmarks_final=s["anees_landmarks_final"], bounds_landmarks=s["bounds_landmarks"],
+        fraction_landmark_steps_inside=s["fraction_landmark_steps_inside"],
+        ate=float(np.mean(res["ate"])), rpe_trans=float(np.mean(res["rpe_trans"])),
+        rpe_rot=float(np.mean(res["rpe_rot"])), runs_per_s=rate, runs_per_s_note=how,
+        compile_seconds=res.compile_seconds, seconds=res.seconds,
+        sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
+        rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))

@@ -44,6 +44,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ..log import get_logger
+from ..log import progress as _progress
+
+_log = get_logger("montecarlo")
+
 __all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult", "configure_cpu", "init_distributed"]
 
 
@@ -181,16 +186,12 @@ def monte_carlo(fn: Callable, base_key, num_runs: int, *, batch_per_device: int 
     nb = max(math.ceil(per / bs), 1)
     keys_sh = NamedSharding(mesh, PartitionSpec("runs"))
     chunks = []
-    bar = None
-    if progress and pi == 0:
-        try:
-            from tqdm.auto import tqdm
-            bar = tqdm(total=len(seeds), desc=desc, unit="run", leave=True)
-        except ImportError:  # pragma: no cover
-            bar = None
+    show = progress and pi == 0
+    if show:
+        _log.info(f"{desc}: {seeds.size} runs in {nb} compiled batch(es) of {bs} (the first compiles)")
     t_first = t_rest = 0.0
     timed = 0
-    for b in range(nb):
+    for b in (_progress(range(nb), desc=f"{desc}: batches") if show else range(nb)):
         s = np.arange(b * bs, (b + 1) * bs) + (seeds[0] if seeds.size else pi * per)
         keys = jax.device_put(run_keys(base_key, s), keys_sh)
         t0 = time.perf_counter()
@@ -202,13 +203,6 @@ def monte_carlo(fn: Callable, base_key, num_runs: int, *, batch_per_device: int 
             t_rest += dt
             timed += bs
         chunks.append(jax.tree.map(np.asarray, out))
-        n_real = int(np.clip(seeds.size - b * bs, 0, bs))
-        if bar is not None:
-            bar.update(n_real)
-        elif progress and pi == 0:
-            print(f"{desc}: {min((b + 1) * bs, seeds.size)}/{seeds.size} runs, {dt:.2f} s", flush=True)
-    if bar is not None:
-        bar.close()
     local = jax.tree.map(lambda *a: np.concatenate(a, 0)[: per], *chunks)
     local = jax.tree.map(lambda a: a[: seeds.size], local)
     if gather and pc > 1 and process_index is None:

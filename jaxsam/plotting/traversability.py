@@ -8,7 +8,8 @@ import numpy as np
 
 from ..grids import CLASS_NAMES, GridSpec, MapSpec
 
-__all__ = ["CLASS_COLORS", "data_xlim", "plot_class_maps", "plot_height_map", "subgrid_polygons"]
+__all__ = ["CLASS_COLORS", "data_xlim", "plot_class_maps", "plot_height_map", "subgrid_polygons",
+           "traversability_figures"]
 
 #: Colours of the classes UNKNOWN, TRAVERSABLE, ROUGH, OBSTACLE (in ``CLASS_NAMES`` order).
 CLASS_COLORS = ("#d9d9d9", "#7fc97f", "#fdc086", "#e31a1c")
@@ -116,3 +117,38 @@ def subgrid_polygons(anchors, spec: GridSpec) -> list:
                              a[1] + s * corners[:, 0] + c * corners[:, 1]], 1))
     return out
 
+
+
+def traversability_figures(ms: MapSpec, spec: GridSpec, truth_cls, observed, maps: dict, shared, shared0,
+                           anchors_p, anchors_q, anchors_q0, csam_info: dict, agreement: float,
+                           agreement0: float) -> dict:
+    """The figures of ``jaxsam traversability``, by file name: ``maps.png`` (the truth on the
+    cells the lasers saw; P's merged map per pose source ``maps["ekf" | "flat" | "imu"]``,
+    the vertical-EKF one with its sub-grids at ``anchors_p``), ``shared_map.png`` (P's map,
+    Q's sub-grids in P's frame after the joint solve (``shared``, ``anchors_q``) and before
+    it (``shared0``, ``anchors_q0``), with their agreements with P) and ``z_layer.png``.
+    ``csam_info``: :func:`jaxsam.simulation.road_csam.simulate_csam`'s ``info`` (alignment
+    errors for the titles)."""
+    from ..grids import UNKNOWN
+
+    truth_show = np.where(observed, truth_cls, UNKNOWN)
+    xlim = data_xlim(observed | (np.asarray(shared.classes) != UNKNOWN), ms)
+    e0 = csam_info["alignment_first_rendezvous_error_xy_m_psi_deg"]
+    e1 = csam_info["alignment_error_xy_m_psi_deg"]
+    return {
+        "maps.png": plot_class_maps([
+            ("ground truth (cells the lasers saw)", truth_show, None),
+            ("P's merged sub-grids at their re-solved C-SAM anchors (z, pitch: vertical EKF)",
+             maps["ekf"].classes, subgrid_polygons(anchors_p, spec), maps["ekf"].features),
+            ("P with flat-ground poses (level vehicle)", maps["flat"].classes, None),
+            ("P with IMU-only pitch", maps["imu"].classes, None)], ms, xlim),
+        "shared_map.png": plot_class_maps([
+            ("P's own map (vertical EKF, C-SAM)", maps["ekf"].classes, None),
+            (f"Q's sub-grids in P's frame through the joint C-SAM alignment and re-solved anchors "
+             f"(alignment error {e1[2]:+.2f} deg); agreement with P {agreement:.3f}",
+             shared.classes, subgrid_polygons(anchors_q, spec)),
+            (f"before the joint solve: Q's own anchors, alignment from the first rendezvous "
+             f"(error {e0[2]:+.2f} deg); agreement {agreement0:.3f}",
+             shared0.classes, subgrid_polygons(anchors_q0, spec))], ms, xlim),
+        "z_layer.png": plot_height_map(maps["ekf"].z, ms, "Z layer (mean height, vertical-EKF poses)", xlim),
+    }

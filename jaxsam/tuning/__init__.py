@@ -6,7 +6,10 @@
 - Losses of ``log sigma``: (a) :func:`trajectory_error` / :func:`csam_supervised_loss`,
   (b) :func:`laplace_nll` / :func:`csam_laplace_loss`, (c) :func:`vertical_nll_loss` (the
   vertical EKF's innovation NLL).
-- :func:`tune`: fit on a batch of runs with an optimistix minimiser (``jaxsam tune``).
+- :func:`tune`: fit on a batch of runs with an optimistix minimiser.
+- :mod:`jaxsam.tuning.fit`: the fits of ``jaxsam tune`` (:func:`csam_setup`, :func:`fit_csam`,
+  :func:`check_csam_gradients`, :func:`ekf_setup`, :func:`fit_ekf`) and their helpers
+  (:func:`fd_check`, :func:`time_call`, :func:`standard_errors`).
 """
 
 from .ekf import VERTICAL_TRUE_FIELDS, vertical_nll_loss, vertical_params
@@ -16,9 +19,12 @@ from .losses import (csam_laplace_loss, csam_supervised_loss, default_solver, la
                      num_active_residuals,
                      linear_logdet, log_noise, log_normaliser, noise_from_log, trajectory_error)
 from .tune import TuneResult, batch_loss, tune
+from .fit import (CsamSetup, check_csam_gradients, csam_setup, ekf_setup, fd_check, fit_csam, fit_ekf,
+                  standard_errors, time_call)
 
 __all__ = ["laplace_terms", "num_active_residuals", "implicit_solve", "ImplicitSolution", "unrolled_gauss_newton", "flatten_values",
            "unflatten_values", "hessian_vector_product", "exact_hessian", "pcg", "laplace_nll", "linear_logdet",
            "log_normaliser", "log_noise", "noise_from_log", "trajectory_error", "csam_laplace_loss",
            "csam_supervised_loss", "default_solver", "vertical_nll_loss", "vertical_params",
-           "VERTICAL_TRUE_FIELDS", "tune", "TuneResult", "batch_loss"]
+           "VERTICAL_TRUE_FIELDS", "tune", "TuneResult", "batch_loss", "CsamSetup", "csam_setup",
+           "check_csam_gradients", "fit_csam", "ekf_setup", "fit_ekf", "fd_check", "time_call", "standard_errors"]

@@ -155,8 +155,9 @@ def main(argv=None) -> int:
                      fraction_inside=round(fraction_inside(np.mean(nees_j[:n], 0), jlo, jhi), 4)))
     print(json.dumps(rows[-1]), flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=2)
+        from jaxsam.io.report import write_json
+
+        write_json(args.json, rows)  # atomic; NaN as null
     return 0
 
 

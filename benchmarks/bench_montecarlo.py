@@ -82,8 +82,9 @@ def main(argv=None) -> int:
             rows.append(row)
             print(json.dumps(row), flush=True)
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(rows, f, indent=1)
+        from jaxsam.io.report import write_json
+
+        write_json(args.json, rows)  # atomic; NaN as null
     return 0
 
 

@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import time
 
 import jax
 import numpy as np
 
 import jaxsam  # noqa: F401  (float64)
-from jaxsam.grids import SplitMergeConfig, split_and_merge_batch
+from jaxsam.grids import split_merge_rate
 
 
 def road_scans(seed: int, batch: int, n_points: int = 181):
@@ -39,22 +38,11 @@ def road_scans(seed: int, batch: int, n_points: int = 181):
 
 def measure(batch: int = 4096, repeats: int = 5, seed: int = 0) -> dict:
     pts, valid = road_scans(seed, batch)
-    pts, valid = jax.device_put(pts), jax.device_put(valid)
-    fn = jax.jit(split_and_merge_batch)
-    cfg = SplitMergeConfig()
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(pts, valid, cfg))
-    compile_s = time.perf_counter() - t0
-    best, best_cpu = np.inf, np.inf
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.process_time()
-        jax.block_until_ready(fn(pts, valid, cfg))
-        best = min(best, time.perf_counter() - t0)
-        best_cpu = min(best_cpu, time.process_time() - c0)
-    return {"scans_per_s": batch / best, "scans_per_cpu_s": batch / best_cpu, "batch": batch,
-            "points_per_scan": pts.shape[1], "compile_s": compile_s, "best_batch_s": best,
-            "cpu_count": os.cpu_count(), "load_average_1min": os.getloadavg()[0],
-            "devices": str(jax.devices())}
+    r = split_merge_rate(jax.device_put(pts), jax.device_put(valid), batch, repeats)
+    return {"scans_per_s": r["scans_per_s"], "scans_per_cpu_s": r["scans_per_cpu_s"], "batch": batch,
+            "points_per_scan": r["points_per_scan"], "compile_s": r["split_merge_compile_s"],
+            "best_batch_s": batch / r["scans_per_s"], "cpu_count": os.cpu_count(),
+            "load_average_1min": r["load_average_1min"], "devices": str(jax.devices())}
 
 
 def main() -> None:

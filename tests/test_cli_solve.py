@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+from _graphs import xy_observations
 
 from jaxsam.cli import main
 from jaxsam.io import g2o_chi2, read_g2o
@@ -40,14 +41,8 @@ def _graph_text(seed: int, drop_last_edge: bool = False) -> str:
     for i, j in edges:
         z = rel(truth[i], truth[j]) + rng.normal(0, [0.05, 0.05, 0.01])
         lines.append(f"EDGE_SE2 {i} {j} {float(z[0])!r} {float(z[1])!r} {float(z[2])!r} 400 0 0 400 0 10000")
-    for i in range(n):
-        for k, m in enumerate(marks):
-            if (i + k) % 2:
-                continue
-            c, s = np.cos(truth[i, 2]), np.sin(truth[i, 2])
-            d = m - truth[i, :2]
-            z = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]]) + rng.normal(0, 0.1, 2)
-            lines.append(f"EDGE_SE2_XY {i} {100 + k} {float(z[0])!r} {float(z[1])!r} 100 0 100")
+    for i, k, z in xy_observations(truth[:n], marks, 2, rng):
+        lines.append(f"EDGE_SE2_XY {i} {100 + k} {float(z[0])!r} {float(z[1])!r} 100 0 100")
     return "\n".join(lines) + "\n"
 
 

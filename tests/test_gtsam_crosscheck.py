@@ -17,6 +17,7 @@ import warnings
 
 import numpy as np
 import pytest
+from _graphs import xy_observations
 
 gtsam = pytest.importorskip("gtsam")
 
@@ -62,14 +63,8 @@ def _graph_text(seed, landmarks):
         z = rel(truth[i], truth[j]) + rng.multivariate_normal(np.zeros(3), cov)
         lines.append(f"EDGE_SE2 {i} {j} {fl(*z)} {fl(*up)}")
     if landmarks:
-        for i in range(n):
-            for k, m in enumerate(marks):
-                if (i + k) % 3:
-                    continue
-                c, s = np.cos(truth[i, 2]), np.sin(truth[i, 2])
-                d = m - truth[i, :2]
-                z = np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1]]) + rng.normal(0, 0.1, 2)
-                lines.append(f"EDGE_SE2_XY {i} {100 + k} {fl(*z)} 100 20 80")
+        for i, k, z in xy_observations(truth[:n], marks, 3, rng):
+            lines.append(f"EDGE_SE2_XY {i} {100 + k} {fl(*z)} 100 20 80")
     lines.append("FIX 0")
     return "\n".join(lines) + "\n"
 

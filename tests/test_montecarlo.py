@@ -165,10 +165,12 @@ def _batch_linear_posterior(layout, trial, Sig, Rz, k):
     return x[2 * k - 2:2 * k], C[2 * k - 2:2 * k, 2 * k - 2:2 * k], lm, lmc, seen
 
 
-@pytest.mark.parametrize("fej,repeat", [(False, False), (True, False), (False, True), (True, True)])
-def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat):
+@pytest.mark.parametrize("fej,repeat,sequential", [(False, False, False), (True, False, False), (False, True, False),
+                                                   (True, True, False), (False, True, True)])
+def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat, sequential):
     """Also with a landmark seen several times in the epoch of its first sighting (the
-    first row initialises it, the others update it: the exact posterior uses them all)."""
+    first row initialises it, the others update it: the exact posterior uses them all), and
+    with the slots processed one at a time (``sequential``: exact too for a linear model)."""
     layout, trial, Sig, Rz = _linear_slam(jax.random.PRNGKey(3), repeat_first=repeat)
     if repeat:
         assert np.all(layout.slot_first.sum() == layout.num_landmarks)
@@ -178,7 +180,7 @@ def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat):
     def outputs(k, st, nis, dof):
         return dict(m=st.mean, P=st.cov)
 
-    _, out = jax.jit(lambda t: ekf_slam(layout, t, fej=fej, outputs=outputs))(trial)
+    _, out = jax.jit(lambda t: ekf_slam(layout, t, fej=fej, outputs=outputs, sequential=sequential))(trial)
     for k in (1, 4, 7, layout.num_epochs - 1):
         p, Pp, lm, lmc, seen = _batch_linear_posterior(layout, trial, Sig, Rz, k)
         m, P = np.asarray(out["m"][k - 1]), np.asarray(out["P"][k - 1])
@@ -272,6 +274,24 @@ def _dense_numpy_ekf(layout, trial, fej):
         m, P = update(m, P, rest)
         out.append((m.copy(), P.copy()))
     return out
+
+
+@pytest.mark.parametrize("sequential", [False, True])
+def test_ekf_gate_rejects_an_outlier_and_nothing_else(tiny_bailey, sequential):
+    """One re-observation moved 10 m: the gated EKF equals the ungated EKF run without that
+    row (the gate, the 1 - 1e-9 quantile, rejects nothing else of a consistent simulation)."""
+    sc, trial = tiny_bailey
+    L = sc.layout
+    o = int(np.flatnonzero(L.obs_pose > L.first_seen[L.obs_landmark])[5])   # a re-observation
+    bad = trial._replace(obs_z=trial.obs_z.at[o].add(jnp.array([10.0, 0.0])))
+    keep = np.arange(L.obs_pose.size) != o
+    L2 = make_layout(L.x0, L.landmarks, L.obs_pose[keep], L.obs_landmark[keep], L.num_epochs, L.dt)
+    assert L2.num_landmarks == L.num_landmarks
+    ref_trial = trial._replace(obs_z=trial.obs_z[keep], obs_cov=trial.obs_cov[keep])
+    fin = lambda lay, t, g: ekf_slam(lay, t, sequential=sequential, gate=g)[0].mean  # noqa: E731
+    gated = jax.jit(lambda t: fin(L, t, chi2_ppf(1 - 1e-9, 2)))(bad)
+    np.testing.assert_allclose(gated, jax.jit(lambda t: fin(L2, t, None))(ref_trial), rtol=0, atol=1e-10)
+    assert np.max(np.abs(np.asarray(jax.jit(lambda t: fin(L, t, None))(bad)) - np.asarray(gated))) > 0.05
 
 
 @pytest.fixture(scope="module")

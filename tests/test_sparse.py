@@ -5,12 +5,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _graphs import pose_graph
 
-from jaxsam.geometry import between, wrap_angle
-from jaxsam.horizontal import factors as F
 from jaxsam.horizontal.csam import joint_problem
 from jaxsam.horizontal.linear import DenseCholesky, linearize
-from jaxsam.horizontal.problem import Values, cost, make_problem, stack_problems
+from jaxsam.horizontal.problem import Values, cost, stack_problems
 from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve, solve_batch
 from jaxsam.horizontal.sparse import SparseCholesky, sparse_structure
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
@@ -30,14 +29,7 @@ def _loop_graph(N=60, seed=0):
                    N // 2 + 12 * N // 60, N - 10 * N // 60])
     i = np.concatenate([np.arange(N - 1), ci])
     j = np.concatenate([np.arange(1, N), cj])
-    z = np.asarray(between(jnp.asarray(truth[i]), jnp.asarray(truth[j]))) + \
-        rng.normal(0, [0.02, 0.02, 0.01], (i.size, 3))
-    groups = [F.between_factors(i, j, z, covariance=np.diag([0.02, 0.02, 0.01]) ** 2),
-              F.prior_factors([0], truth[:1], covariance=np.diag([0.1, 0.1, 0.05]) ** 2)]
-    p = make_problem(N, 0, groups)
-    init = truth + rng.normal(0, [0.2, 0.2, 0.05], truth.shape)
-    init[:, 2] = np.asarray(wrap_angle(jnp.asarray(init[:, 2])))
-    return p, Values(jnp.asarray(init), jnp.zeros((0, 2)))
+    return pose_graph(truth, i, j, rng)
 
 
 @pytest.fixture(scope="module")

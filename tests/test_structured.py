@@ -4,11 +4,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _graphs import pose_graph
 
-from jaxsam.horizontal import factors as F
 from jaxsam.horizontal.csam import joint_problem
 from jaxsam.horizontal.linear import DenseCholesky, linearize
-from jaxsam.horizontal.problem import Values, cost, make_problem, stack_problems
+from jaxsam.horizontal.problem import Values, cost, stack_problems
 from jaxsam.horizontal.solver import (LevenbergMarquardt, marginal_covariances, solve,
                                       solve_batch)
 from jaxsam.horizontal.structured import ChainSchur, chain_structure
@@ -31,17 +31,9 @@ def _loop_graph():
     N = 40
     t = np.linspace(0, 2 * np.pi, N, endpoint=False)
     truth = np.stack([3 * np.cos(t), 3 * np.sin(t), t + np.pi / 2], 1)
-    from jaxsam.geometry import between, wrap_angle
     i = np.concatenate([np.arange(N - 1), [0, 5, 10, 30]])
     j = np.concatenate([np.arange(1, N), [N - 1, 25, 35, 38]])
-    z = np.asarray(between(jnp.asarray(truth[i]), jnp.asarray(truth[j]))) + \
-        rng.normal(0, [0.02, 0.02, 0.01], (i.size, 3))
-    groups = [F.between_factors(i, j, z, covariance=np.diag([0.02, 0.02, 0.01]) ** 2),
-              F.prior_factors([0], truth[:1], covariance=np.diag([0.1, 0.1, 0.05]) ** 2)]
-    p = make_problem(N, 0, groups)
-    init = truth + rng.normal(0, [0.2, 0.2, 0.05], truth.shape)
-    init[:, 2] = np.asarray(wrap_angle(jnp.asarray(init[:, 2])))
-    return p, Values(jnp.asarray(init), jnp.zeros((0, 2)))
+    return pose_graph(truth, i, j, rng)
 
 
 def test_structure_is_chain_plus_border(csam):

@@ -159,10 +159,3 @@ def run(args) -> int:
         plt.close(fig)
     log(f"wrote {out / 'metrics.json'}; targets: {targets}")
     return 0
-
-
-def main(argv=None) -> int:
-    import argparse
-    p = argparse.ArgumentParser(prog="jaxsam association", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))

@@ -190,10 +190,3 @@ def run(args) -> int:
     write_metrics(out, metrics)
     log(f"consistency: wrote {out}/metrics.json and 4 figures")
     return 0
-
-
-def main(argv=None) -> int:
-    import argparse
-    p = argparse.ArgumentParser(prog="consistency", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))

@@ -167,10 +167,3 @@ def run(args) -> int:
     for k, v in kinds.items():
         log(f"  chi2 {k}: {v['chi2']:.1f} over {v['residuals']} residuals ({v['chi2_per_residual']:.3f})")
     return 0
-
-
-def main(argv=None) -> int:
-    import argparse
-    p = argparse.ArgumentParser(prog="jaxsam demo", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))

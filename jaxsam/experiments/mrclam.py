@@ -24,7 +24,7 @@ from ..datasets.mrclam import log as _log
 from ..io.atomic import check_folder_writable
 from ..io.report import save_figure, write_metrics
 
-__all__ = ["add_arguments", "run", "main"]
+__all__ = ["add_arguments", "run"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -138,13 +138,9 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    from ..cli import run_guarded as _run_guarded
-
-    p = argparse.ArgumentParser(prog="jaxsam mrclam", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return _run_guarded("mrclam", run, p.parse_args(argv), False)
-
-
 if __name__ == "__main__":  # pragma: no cover
-    raise SystemExit(main())
+    import sys
+
+    from ..cli import main
+
+    raise SystemExit(main(["mrclam", *sys.argv[1:]]))

@@ -37,7 +37,7 @@ from ..datasets.g2o import (ChunkProgress, check_outputs, read_graph, solution_r
 from ..horizontal.auto import LINEAR_SOLVERS, make_solver  # noqa: F401  (re-exported)
 from ..io.report import write_metrics
 
-__all__ = ["add_arguments", "run", "main", "solve_graph", "solve_graphs", "solve_chunked",
+__all__ = ["add_arguments", "run", "solve_graph", "solve_graphs", "solve_chunked",
            "structure_difference", "make_solver"]
 
 _EPILOG = """\
@@ -149,11 +149,3 @@ def run(args) -> int:
                   f"(status {r['status']} after {r['iterations']} iterations)"
                   f"{'; output ' + kept if kept else ''}", file=sys.stderr)
     return code
-
-
-def main(argv=None) -> int:
-    from ..cli import run_guarded as _run_guarded
-
-    parser = argparse.ArgumentParser(prog="jaxsam solve", description=__doc__.splitlines()[0])
-    add_arguments(parser)
-    return _run_guarded("solve", run, parser.parse_args(argv), "--debug" in (argv or []))

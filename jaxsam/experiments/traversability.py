@@ -230,14 +230,6 @@ def run(args) -> int:
     return 0
 
 
-def main(argv=None) -> int:
-    import argparse
-    p = argparse.ArgumentParser(prog="jaxsam traversability", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))
-
-
-
 def _save(fig, path) -> None:
     import matplotlib.pyplot as plt
 

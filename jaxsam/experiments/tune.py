@@ -132,10 +132,3 @@ def run(args) -> int:
     write_metrics(args.out, metrics, {"run_s": time.perf_counter() - t0})
     log(f"tune: wrote {args.out}/metrics.json and params.png")
     return 0
-
-
-def main(argv=None) -> int:
-    import argparse
-    p = argparse.ArgumentParser(prog="jaxsam tune", description=__doc__.splitlines()[0])
-    add_arguments(p)
-    return run(p.parse_args(argv))

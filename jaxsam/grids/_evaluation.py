@@ -93,10 +93,10 @@ def map_metrics(pred, truth, observed, tol: int = 1) -> dict:
 
 
 
-def split_merge_rate(points2d, valid, batch: int) -> dict:
+def split_merge_rate(points2d, valid, batch: int, repeats: int = 3) -> dict:
     """Throughput of :func:`split_and_merge_batch` on ``batch`` scans tiled from the
     ``(S, N, 2)`` cross-sections ``points2d`` (``valid``: ``(S, N)``), after compile: the best
-    of 3 calls, in scans per wall-clock second (``scans_per_s``) and per CPU second
+    of ``repeats`` calls, in scans per wall-clock second (``scans_per_s``) and per CPU second
     (``scans_per_cpu_s``, which other jobs on a shared machine do not distort), with the
     compile time and the 1-minute load average."""
     n = points2d.shape[0]
@@ -109,7 +109,7 @@ def split_merge_rate(points2d, valid, batch: int) -> dict:
     jax.block_until_ready(fn(P, V, cfg))
     compile_s = time.perf_counter() - t0
     best, best_cpu = np.inf, np.inf
-    for _ in range(3):
+    for _ in range(repeats):
         c0, t0 = time.process_time(), time.perf_counter()
         jax.block_until_ready(fn(P, V, cfg))
         best, best_cpu = min(best, time.perf_counter() - t0), min(best_cpu, time.process_time() - c0)

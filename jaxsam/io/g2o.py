@@ -283,26 +283,16 @@ def parse_g2o(text: str, *, name: str = "<string>", gauge: str = "auto",
         return sindex[pos_c].astype(np.int64)
 
     groups, factor_lines = [], {}
-    eid, eval_, eline = parsed["EDGE_SE2"]
-    if eline.size:
-        i = resolve(eid[:, 0], _POSE, eline, "EDGE_SE2", "first vertex")
-        j = resolve(eid[:, 1], _POSE, eline, "EDGE_SE2", "second vertex")
-        W = _sqrt_info(eval_[:, 3:], 3, eline, "EDGE_SE2", err)
-        groups.append(_group("between", (i, j), eval_[:, :3], W))
-        factor_lines["between"] = eline
-    oid, oval, oline = parsed["EDGE_SE2_XY"]
-    if oline.size:
-        i = resolve(oid[:, 0], _POSE, oline, "EDGE_SE2_XY", "pose")
-        j = resolve(oid[:, 1], _POINT, oline, "EDGE_SE2_XY", "point")
-        W = _sqrt_info(oval[:, 2:], 2, oline, "EDGE_SE2_XY", err)
-        groups.append(_group("point", (i, j), oval[:, :2], W))
-        factor_lines["point"] = oline
-    rid, rval, rline = parsed["EDGE_PRIOR_SE2"]
-    if rline.size:
-        i = resolve(rid[:, 0], _POSE, rline, "EDGE_PRIOR_SE2", "vertex")
-        W = _sqrt_info(rval[:, 3:], 3, rline, "EDGE_PRIOR_SE2", err)
-        groups.append(_group("prior", (i,), rval[:, :3], W))
-        factor_lines["prior"] = rline
+    # tag -> (kind, (vertex type, slot name) per vertex, dimension)
+    for tag, (kind, slots, m) in {"EDGE_SE2": ("between", ((_POSE, "first vertex"), (_POSE, "second vertex")), 3),
+                                  "EDGE_SE2_XY": ("point", ((_POSE, "pose"), (_POINT, "point")), 2),
+                                  "EDGE_PRIOR_SE2": ("prior", ((_POSE, "vertex"),), 3)}.items():
+        ids, vals, lines_at = parsed[tag]
+        if lines_at.size:
+            idx = tuple(resolve(ids[:, c], want, lines_at, tag, slot) for c, (want, slot) in enumerate(slots))
+            groups.append(_group(kind, idx, vals[:, :m], _sqrt_info(vals[:, m:], m, lines_at, tag, err)))
+            factor_lines[kind] = lines_at
+    eline = parsed["EDGE_SE2"][2]
 
     if init is not None:
         pval, lval, ncomp = _initial_guess(pid, pval, lval, groups, init, name, eline, err)

@@ -87,7 +87,8 @@ def repeat_slots(layout):
     return xp.asarray(layout.slot_mask) & ~xp.asarray(layout.slot_first) & (ep == first)
 
 
-def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outputs):
+def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outputs, gate: float | None = None,
+             sequential: bool = False):
     """Run the EKF (``fej=False``) or the FEJ-EKF (``fej=True``) over one trial.
 
     Per epoch: predict; one batched update with the landmarks seen before this epoch;
@@ -104,6 +105,14 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         trial: :class:`jaxsam.montecarlo.scenarios.SlamTrial` (the truth is not used).
         outputs: ``outputs(k, state, nis, nis_dof) -> pytree`` evaluated after epoch ``k``
             (``k = 1..K-1``) inside the scan; stacked along a leading ``K-1`` axis.
+        gate: chi2 gating (``None``: off): a re-observation whose own innovation
+            ``nu_v^T S_vv^-1 nu_v`` (2 dof, against the predicted state) exceeds ``gate`` is
+            left out of the update (e.g. ``chi2_ppf(0.999, 2)``,
+            :func:`jaxsam.montecarlo.chi2.chi2_ppf`); first sightings are never gated.
+        sequential: process an epoch's slots one at a time, in slot order (each one a
+            first sighting or an update, relinearised at the estimate after the slots
+            before it, and gated against it) instead of the batched update; for data whose
+            slots are in time order (MR.CLAM's gated EKF).
 
     Returns:
         ``(final FilterState, stacked outputs)``. Starts at ``layout.x0`` with zero
@@ -156,6 +165,15 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
              + jnp.einsum("vac,vcq->vaq", Hl, PHt[cf].reshape(V, 2, 2 * V))).reshape(2 * V, 2 * V)
         S = S + _block_diag(Rz * a + jnp.eye(2)[None] * (1.0 - a))
         S = 0.5 * (S + S.T)
+        if gate is not None:   # drop the slots whose own innovation is beyond the gate
+            Svv = S.reshape(V, 2, V, 2)[jnp.arange(V), :, jnp.arange(V), :]          # (V, 2, 2)
+            nv = (z - zhat) * act[:, None]
+            d2 = jnp.einsum("va,va->v", nv, jnp.linalg.solve(Svv, nv[..., None])[..., 0])
+            keep = jnp.where(d2 <= gate, 1.0, 0.0)
+            act = act * keep
+            k2 = jnp.repeat(keep, 2)
+            PHt = PHt * k2[None, :]
+            S = S * k2[:, None] * k2[None, :] + jnp.diag(1.0 - k2)
         nu = ((z - zhat) * act[:, None]).reshape(-1)
         up = condition(m, P, PHt, S, nu)                    # P - K (P H^T)^T
         m = up.mean.at[2].set(wrap_angle(up.mean[2]))
@@ -182,10 +200,21 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         first = state.first_lm.at[lid].add(l_new)
         return FilterState(m, P, state.prev_pred, first)
 
+    def one_slot(oi, msk, fst, oz, oc):
+        def body(carry, e):                                  # e: one-hot of the slot
+            st, nis, dof = carry
+            st, nis1, dof1 = update(st, oi, e * msk * (1.0 - fst), oz, oc)
+            return (augment(st, oi, e * msk * fst, oz, oc), nis + nis1, dof + dof1), None
+        return body
+
     def step(state, xs):
         k, z, Sig, oi, msk, fst, rp = xs
         state = predict(state, z, Sig)
         oz, oc = trial.obs_z[oi], trial.obs_cov[oi]
+        if sequential:
+            (state, nis, dof), _ = jax.lax.scan(one_slot(oi, msk, fst, oz, oc),
+                                                (state, jnp.zeros(()), jnp.zeros(())), jnp.eye(V))
+            return state, outputs(k, state, nis, dof)
         state, nis, dof = update(state, oi, msk * (1.0 - fst) * (1.0 - rp), oz, oc)
         state = augment(state, oi, msk * fst, oz, oc)
         if has_repeat:

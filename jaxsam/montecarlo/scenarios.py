@@ -162,47 +162,40 @@ def _observations(ranges, bearings, sigma_r, sigma_b):
     return cartesian_observation(ranges, bearings), observation_covariance(ranges, bearings, sigma_r, sigma_b)
 
 
-def bailey_scenario(cfg: _bailey.BaileyConfig | None = None) -> SlamScenario:
-    """Bailey's simulator set-up (:mod:`jaxsam.simulation.bailey`) in epoch form."""
-    cfg = _bailey.BaileyConfig() if cfg is None else cfg
-    L = _bailey.make_layout(cfg)
+def _simulator_scenario(name: str, sim, cfg, model, dt_control: float, control_sigmas, extra_info=None):
+    """A fixed-layout simulator (``sim``: :mod:`jaxsam.simulation.bailey` or ``huang``) in
+    epoch form: per epoch the controls composed through ``model`` into one increment and its
+    covariance (:func:`composite_increment`), the observations in Cartesian form."""
+    L = sim.make_layout(cfg)
     K = L.truth.shape[0]
     layout = make_layout(L.truth[0], L.landmarks, L.obs_pose, L.obs_landmark, K, cfg.dt_observe)
-    sig = jnp.array([cfg.sigma_v, cfg.sigma_g])
-
-    def model(x, u, dt):
-        return _bailey.vehicle_model(x, u, dt, cfg.wheelbase)
+    sig = jnp.asarray(control_sigmas)
 
     def simulate(key):
-        d = _bailey.simulate(key, cfg, L)
-        z, S = jax.vmap(lambda u: composite_increment(model, u, cfg.dt_control, sig))(d.controls)
+        d = sim.simulate(key, cfg, L)
+        z, S = jax.vmap(lambda u: composite_increment(model, u, dt_control, sig))(d.controls)
         oz, oc = _observations(d.ranges, d.bearings, cfg.sigma_r, cfg.sigma_b)
         return SlamTrial(L.truth, z, S, oz, oc)
 
     info = dict(config=cfg._asdict(), num_epochs=K, num_landmarks=layout.num_landmarks,
-                num_observations=int(layout.obs_pose.size), waypoints=np.asarray(L.waypoints),
+                num_observations=int(layout.obs_pose.size), **(extra_info(L) if extra_info else {}),
                 truth=np.asarray(L.truth), landmarks=np.asarray(layout.landmarks))
-    return SlamScenario("bailey", layout, simulate, info)
+    return SlamScenario(name, layout, simulate, info)
+
+
+def bailey_scenario(cfg: _bailey.BaileyConfig | None = None) -> SlamScenario:
+    """Bailey's simulator set-up (:mod:`jaxsam.simulation.bailey`) in epoch form."""
+    cfg = _bailey.BaileyConfig() if cfg is None else cfg
+    return _simulator_scenario("bailey", _bailey, cfg, lambda x, u, dt: _bailey.vehicle_model(x, u, dt, cfg.wheelbase),
+                               cfg.dt_control, [cfg.sigma_v, cfg.sigma_g],
+                               lambda L: {"waypoints": np.asarray(L.waypoints)})
 
 
 def huang_scenario(cfg: _huang.HuangConfig | None = None) -> SlamScenario:
     """Huang et al.'s circle (:mod:`jaxsam.simulation.huang`) in epoch form."""
     cfg = _huang.HuangConfig() if cfg is None else cfg
-    L = _huang.make_layout(cfg)
-    K = L.truth.shape[0]
-    layout = make_layout(L.truth[0], L.landmarks, L.obs_pose, L.obs_landmark, K, cfg.dt_observe)
-    sig = jnp.array([cfg.sigma_v, cfg.sigma_omega])
-
-    def simulate(key):
-        d = _huang.simulate(key, cfg, L)
-        z, S = jax.vmap(lambda u: composite_increment(_huang.unicycle_model, u, cfg.dt_odometry, sig))(d.controls)
-        oz, oc = _observations(d.ranges, d.bearings, cfg.sigma_r, cfg.sigma_b)
-        return SlamTrial(L.truth, z, S, oz, oc)
-
-    info = dict(config=cfg._asdict(), num_epochs=K, num_landmarks=layout.num_landmarks,
-                num_observations=int(layout.obs_pose.size), truth=np.asarray(L.truth),
-                landmarks=np.asarray(layout.landmarks))
-    return SlamScenario("huang", layout, simulate, info)
+    return _simulator_scenario("huang", _huang, cfg, _huang.unicycle_model, cfg.dt_odometry,
+                               [cfg.sigma_v, cfg.sigma_omega])
 
 
 def csam_scenario(scenario=None, vehicle: int = 0) -> SlamScenario:

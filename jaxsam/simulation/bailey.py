@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import wrap_angle
-from .sensors import noisy_range_bearing
+from .sensors import noisy_controls_and_observations
 
 __all__ = ["BaileyConfig", "BaileyLayout", "BaileyData", "vehicle_model", "make_layout", "simulate"]
 
@@ -193,8 +193,4 @@ def make_layout(cfg: BaileyConfig) -> BaileyLayout:
 
 def simulate(key, cfg: BaileyConfig, layout: BaileyLayout) -> BaileyData:
     """One trial's noisy controls and observations (jit- and vmap-able over ``key``)."""
-    kc, kr, kb = jax.random.split(key, 3)
-    noise = jax.random.normal(kc, layout.controls.shape) * jnp.array([cfg.sigma_v, cfg.sigma_g])[None, None, :]
-    r, b = noisy_range_bearing(kr, kb, layout.truth[layout.obs_pose],
-                               layout.landmarks[layout.obs_landmark], cfg.sigma_r, cfg.sigma_b)
-    return BaileyData(layout.controls + noise, r, b)
+    return BaileyData(*noisy_controls_and_observations(key, layout, [cfg.sigma_v, cfg.sigma_g], cfg.sigma_r, cfg.sigma_b))

@@ -24,7 +24,7 @@ import numpy as np
 
 from ..geometry import wrap_angle
 from ..horizontal.motion import predict
-from .sensors import noisy_range_bearing
+from .sensors import noisy_controls_and_observations
 
 __all__ = ["HuangConfig", "HuangLayout", "HuangData", "make_layout", "simulate"]
 
@@ -109,8 +109,4 @@ def make_layout(cfg: HuangConfig) -> HuangLayout:
 
 def simulate(key, cfg: HuangConfig, layout: HuangLayout) -> HuangData:
     """One trial's noisy odometry and observations (jit- and vmap-able over ``key``)."""
-    kc, kr, kb = jax.random.split(key, 3)
-    noise = jax.random.normal(kc, layout.controls.shape) * jnp.array([cfg.sigma_v, cfg.sigma_omega])[None, None, :]
-    r, b = noisy_range_bearing(kr, kb, layout.truth[layout.obs_pose],
-                               layout.landmarks[layout.obs_landmark], cfg.sigma_r, cfg.sigma_b)
-    return HuangData(layout.controls + noise, r, b)
+    return HuangData(*noisy_controls_and_observations(key, layout, [cfg.sigma_v, cfg.sigma_omega], cfg.sigma_r, cfg.sigma_b))

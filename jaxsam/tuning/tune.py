@@ -117,14 +117,26 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
     t0 = time.perf_counter()
     state = solver.init(fn, params0, data, options, f_struct, None, tags)
     y = params0
-    history, losses = [params0], [float(value(params0, data))]
+    history, losses = [params0], [None]
     flat = lambda p: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(p)])  # noqa: E731
-    if verbose:
-        print_fn(f"tune: step 0 loss {losses[0]:.6g} params {np.array2string(flat(y), precision=4)}")
+
+    def first_loss(y1, state1):
+        # optimistix's quasi-Newton first step evaluates (and accepts) params0 itself: its
+        # loss is in the state, so the forward loss need not be compiled apart
+        same = all(bool(np.array_equal(a, b)) for a, b in zip(jax.tree.leaves(y1), jax.tree.leaves(params0)))
+        f0 = float(state1.f_info.f) if same and hasattr(state1, "f_info") else float(value(params0, data))
+        if verbose:
+            print_fn(f"tune: step 0 loss {f0:.6g} params {np.array2string(flat(params0), precision=4)}")
+        return f0
+
     done, n = False, 0
+    if max_steps < 1:
+        losses[0] = first_loss(None, None)
     while n < max_steps:
         y, state, _ = step(y, state, data)
         n += 1
+        if n == 1:
+            losses[0] = first_loss(y, state)
         done, result = term(y, state, data)
         done = bool(done)
         # ``y`` is the last accepted point; the loss there is in the state

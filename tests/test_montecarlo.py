@@ -289,7 +289,8 @@ def test_ekf_gate_rejects_an_outlier_and_nothing_else(tiny_bailey, sequential):
     assert L2.num_landmarks == L.num_landmarks
     ref_trial = trial._replace(obs_z=trial.obs_z[keep], obs_cov=trial.obs_cov[keep])
     fin = lambda lay, t, g: ekf_slam(lay, t, sequential=sequential, gate=g)[0].mean  # noqa: E731
-    gated = jax.jit(lambda t: fin(L, t, chi2_ppf(1 - 1e-9, 2)))(bad)
+    gate = chi2_ppf(1 - 1e-9, 2)                                            # 41.4, a float
+    gated = jax.jit(lambda t: fin(L, t, gate))(bad)
     np.testing.assert_allclose(gated, jax.jit(lambda t: fin(L2, t, None))(ref_trial), rtol=0, atol=1e-10)
     assert np.max(np.abs(np.asarray(jax.jit(lambda t: fin(L, t, None))(bad)) - np.asarray(gated))) > 0.05
 

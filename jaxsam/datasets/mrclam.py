@@ -21,7 +21,6 @@ on NumPy inputs, results back as NumPy).
 
 from __future__ import annotations
 
-import sys
 import time
 
 import equinox as eqx
@@ -31,6 +30,7 @@ import numpy as np
 
 from ..geometry import between as _between_j, compose, transform_point as _transform_j, wrap_angle
 from ..horizontal.csam import NoiseParams
+from ..log import get_logger
 from ..horizontal.motion import body_increment
 from ..horizontal.problem import check_values
 from ..horizontal.solver import solve as _solve
@@ -50,11 +50,14 @@ __all__ = ["MrclamDataset", "MrclamRobot", "MrclamError", "load_mrclam", "read_t
 
 #: Outlier gate of :func:`solve_gated` and the gated EKF: the chi2(2) quantile at this probability.
 GATE_PROB = 0.999
+_logger = get_logger("mrclam")
 MAX_KEYFRAMES = 200_000  # prepare() refuses more keyframes than this (all robots together)
 
 
 def log(msg: str) -> None:
-    print(f"[mrclam {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+    """A progress line of the pipeline on the ``jaxsam`` logger (stderr through the command
+    line), stamped with the wall-clock time."""
+    _logger.info(f"mrclam {time.strftime('%H:%M:%S')}: {msg}")
 
 
 _SOLVE_NO_ADJOINT = eqx.filter_jit(lambda p, v, s: _solve(p, v, s, adjoint=None))

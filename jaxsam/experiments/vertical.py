@@ -187,67 +187,23 @@ def run(args) -> int:
         f"(median {metrics['anees_median_over_time']:.2f}) bounds [{lo:.3f}, {hi:.3f}]; "
         f"lost track {metrics['lost_track_fraction']:.3f}")
 
-    # ---- Fig. 16: pitch over the run (run 0)
+    from ..plotting.vertical import plot_anees_over_time, plot_ground_profile, plot_pitch
+
     t = np.asarray(truth.t[0])
-    sd = np.sqrt(np.asarray(est.var[0, :, V._model.I_THETA_R])) * deg
     fig, ax = plt.subplots(figsize=(9, 3.6))
-    ax.plot(t, np.asarray(imu.pitch[0]) * deg, color="0.75", lw=0.6, label="IMU only")
-    ax.plot(t, np.asarray(flat.pitch[0]) * deg, color="tab:orange", lw=0.6, alpha=0.7,
-            label="flat-ground assumption")
-    ax.plot(t, th_true[0] * deg, "k", lw=1.0, label="truth")
-    ax.plot(t, th_ekf[0] * deg, color="tab:blue", lw=1.0, label="EKF")
-    ax.fill_between(t, th_ekf[0] * deg - 2 * sd, th_ekf[0] * deg + 2 * sd, color="tab:blue",
-                    alpha=0.2, lw=0, label="EKF 2 sigma")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("body pitch (deg, nose down > 0)")
-    ax.set_title(f"Robot pitch angle ({args.scenario}; negative = uphill, paper Fig. 16)")
-    ax.set_ylim(np.nanmin(th_true[0] * deg) - 3, np.nanmax(th_true[0] * deg) + 3)
-    ax.legend(loc="lower left", fontsize=7, ncol=3)
-    ax.grid(alpha=0.3)
+    plot_pitch(ax, t, th_true[0], th_ekf[0], np.sqrt(np.asarray(est.var[0, :, V._model.I_THETA_R])),
+               imu.pitch[0], flat.pitch[0], args.scenario)
     save_figure(fig, out / "fig16_pitch.png")
     plt.close(fig)
-
-    # ---- Fig. 17: ground profile (run 0)
-    m0 = cells[0]
-    gx0 = gx[0]
     irr = np.asarray(fl.irregular[0]).any(axis=1)
     x_irr = np.asarray(est.x_front[0])[irr] + np.asarray(est.mean[0, irr, V._model.i_d(0)])
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True,
-                                 gridspec_kw=dict(height_ratios=[2, 1]))
-    a1.plot(gx0[m0], z_true[0][m0] * 100, "k", lw=1.2, label="truth")
-    a1.plot(gx0[m0], z_imu[0][m0] * 100, color="0.6", lw=0.7, label="IMU only")
-    a1.plot(gx0[m0], np.full(m0.sum(), z0[0, 0] * 100), color="tab:orange", lw=0.8,
-            label="flat-ground assumption")
-    a1.plot(gx0[m0], z_ekf[0][m0] * 100, color="tab:blue", lw=1.0, label="EKF")
-    if x_irr.size:
-        a1.plot(x_irr, np.interp(x_irr, gx0, z_ekf[0]) * 100, "rx", ms=4,
-                label="flagged irregularity")
-    a1.set_ylabel("height (cm)")
-    a1.set_title(f"Estimated ground profile ({args.scenario}, run 0; paper Fig. 17, "
-                 "axes not to scale)")
-    a1.legend(fontsize=7, loc="upper left")
-    a1.grid(alpha=0.3)
-    a2.plot(gx0[m0], (z_imu[0] - z_true[0])[m0] * 100, color="0.6", lw=0.7, label="IMU only")
-    a2.plot(gx0[m0], (z_ekf[0] - z_true[0])[m0] * 100, color="tab:blue", lw=1.0, label="EKF")
-    a2.axhline(0, color="k", lw=0.5)
-    a2.set_xlabel("distance along the path (m)")
-    a2.set_ylabel("error (cm)")
-    a2.legend(fontsize=7)
-    a2.grid(alpha=0.3)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True, gridspec_kw=dict(height_ratios=[2, 1]))
+    plot_ground_profile(a1, a2, gx[0], cells[0], z_true[0], z_ekf[0], z_imu[0], float(z0[0, 0]), x_irr,
+                        args.scenario)
     save_figure(fig, out / "fig17_ground_profile.png")
     plt.close(fig)
-
-    # ---- ANEES over time
     fig, ax = plt.subplots(figsize=(9, 3.2))
-    ax.semilogy(t, anees_t, color="tab:blue", lw=0.8, label=f"ANEES ({N} runs, / {n} states)")
-    ax.semilogy(t, np.median(nees, axis=0) / n, color="tab:green", lw=0.8,
-                label="median NEES / n")
-    ax.axhline(lo, color="k", ls="--", lw=0.7, label="95% bounds")
-    ax.axhline(hi, color="k", ls="--", lw=0.7)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("NEES / n")
-    ax.legend(fontsize=7)
-    ax.grid(alpha=0.3, which="both")
+    plot_anees_over_time(ax, t, nees, n, (lo, hi))
     save_figure(fig, out / "anees.png")
     plt.close(fig)
     log(f"wrote {out}/metrics.json, fig16_pitch.png, fig17_ground_profile.png, anees.png")

@@ -82,12 +82,19 @@ T WrapAngle(const T& a) {
   return a - T(two_pi * k);
 }
 
-// g2o EDGE_SE2 error t2v(z^-1 (x_i^-1 x_j)), whitened.
-struct Se2Residual {
-  Se2Residual(const double* z, const double* W) {
+// A measurement z (NZ values) and its whitening matrix W (row-major, NW values).
+template <int NZ, int NW>
+struct Whitened {
+  Whitened(const double* z, const double* W) {
     std::memcpy(z_, z, sizeof z_);
     std::memcpy(W_, W, sizeof W_);
   }
+  double z_[NZ], W_[NW];
+};
+
+// g2o EDGE_SE2 error t2v(z^-1 (x_i^-1 x_j)), whitened.
+struct Se2Residual : Whitened<3, 9> {
+  using Whitened::Whitened;
   template <typename T>
   bool operator()(const T* xi, const T* xj, T* res) const {
     using std::cos; using std::sin;
@@ -105,15 +112,11 @@ struct Se2Residual {
     for (int r = 0; r < 3; ++r) res[r] = W_[r * 3 + 0] * ex + W_[r * 3 + 1] * ey + W_[r * 3 + 2] * et;
     return true;
   }
-  double z_[3], W_[9];
 };
 
 // g2o EDGE_SE2_XY error R_i^T (l - t_i) - z, whitened.
-struct XyResidual {
-  XyResidual(const double* z, const double* W) {
-    std::memcpy(z_, z, sizeof z_);
-    std::memcpy(W_, W, sizeof W_);
-  }
+struct XyResidual : Whitened<2, 4> {
+  using Whitened::Whitened;
   template <typename T>
   bool operator()(const T* xi, const T* l, T* res) const {
     using std::cos; using std::sin;
@@ -125,7 +128,6 @@ struct XyResidual {
     res[1] = W_[2] * ex + W_[3] * ey;
     return true;
   }
-  double z_[2], W_[4];
 };
 
 // Peak resident set of this program: VmHWM of /proc/self/status (reset by exec, unlike

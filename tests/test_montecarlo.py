@@ -48,6 +48,8 @@ def test_chi2_ppf_floats_and_arrays_match_scipy():
     np.testing.assert_allclose(chi2_ppf(p, d), stats.chi2.ppf(p, d), rtol=1e-10)
     with pytest.raises(ValueError, match="0 < prob < 1"):
         chi2_ppf(1.0, 2)
+    # a constant inside a jitted function too
+    assert float(jax.jit(lambda x: x * chi2_ppf(0.95, 4))(1.0)) == pytest.approx(stats.chi2.ppf(0.95, 4), rel=1e-12)
 
 
 def test_bounds_bad_input():

@@ -176,31 +176,6 @@ def test_unconverged_solve_flags_status_and_gives_a_finite_gradient(tiny):
     assert int(status) != 0 and np.isfinite(float(val)) and np.all(np.isfinite(_flat(g)))
 
 
-def test_vmap_of_implicit_gradient_equals_loop_one_vehicle():
-    # the default-set check of the slow test below: jax.vmap over runs of the implicit
-    # gradient of loss (b) equals the per-run gradients, on one vehicle's own problem (two
-    # factor kinds instead of four: a smaller compile)
-    from jaxsam.horizontal.csam import vehicle_problem
-
-    sc = Scenario(num_steps=8, num_landmarks=6, slip_vehicle=-1)
-    layout = make_layout(sc)
-    data = jax.jit(jax.vmap(lambda k: simulate(k, sc, layout)))(jax.random.split(jax.random.PRNGKey(4), 2))
-
-    def loss(q, d):
-        cp = vehicle_problem(sc, layout, d, 0, noise_from_log(q))
-        return laplace_terms(cp.problem, implicit_solve(cp.problem, cp.init).values) / num_active_residuals(cp.problem)
-
-    g = jax.grad(loss)
-    p = _off(sc)
-    batched = jax.jit(jax.vmap(g, in_axes=(None, 0)))(p, data)
-    one = jax.jit(g)
-    for b in range(2):
-        ref = _flat(one(p, jax.tree.map(lambda x: x[b], data)))
-        assert np.all(np.isfinite(ref)) and np.abs(ref).max() > 1e-3  # a real, non-zero gradient
-        np.testing.assert_allclose(_flat(jax.tree.map(lambda x: x[b], batched)), ref, rtol=1e-9, atol=1e-15)
-
-
-@pytest.mark.slow  # the full two-vehicle problem; the one-vehicle check above runs by default
 def test_vmap_of_gradient_equals_loop(tiny, both):
     layout, data, run0, p = tiny
     vj, init = both

@@ -62,13 +62,14 @@ def chi2_quantile(p, dof, newton_steps: int = 16):
 def _ppf(prob: float, dof: float) -> float:
     if not (0.0 < prob < 1.0 and dof > 0):
         raise ValueError(f"chi-square quantile needs 0 < prob < 1 and dof > 0, got {prob}, {dof}")
-    return float(chi2_quantile(prob, dof))
+    with jax.ensure_compile_time_eval():   # a constant even when called while tracing
+        return float(chi2_quantile(prob, dof))
 
 
 def chi2_ppf(prob, dof):
     """:func:`chi2_quantile` outside jit (``scipy.stats.chi2.ppf``'s arguments): a float for
     scalar ``prob`` and ``dof``, a NumPy array when they broadcast to one; scalar values are
-    cached.
+    cached. Evaluated at once, also inside a jitted function (a constant there).
 
     Raises:
         ValueError: ``prob`` not in (0, 1) or ``dof <= 0``.

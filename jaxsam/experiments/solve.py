@@ -105,8 +105,11 @@ def run(args) -> int:
         graphs = [read_graph(p, args.missing_vertices, args.init) for p in args.batch]
         solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem)
         print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
-              f"{graphs[0].num_points} points each; method {args.method}", file=sys.stderr)
+              f"{graphs[0].num_points} points each; method {args.method}; compiling one vmapped solve",
+              file=sys.stderr, flush=True)
         sol, compile_s, solve_s = solve_graphs(graphs, solver)
+        print(f"jaxsam solve: compiled in {compile_s:.2f} s, {len(graphs)} files solved in {solve_s:.2f} s",
+              file=sys.stderr, flush=True)
         files = [{"file": g.path, **_result(sol, i)} for i, g in enumerate(graphs)]
         report = {"method": args.method, "batch_size": len(graphs),
                   "linear_solver": type(solver.linear_solver).__name__,

@@ -151,6 +151,7 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
     def update(state, oi, act, z, Rz):
         """Batched update with the slots ``act`` = 1 (others: ``H = 0``, ``nu = 0``, ``R = I``)."""
         m, P = state.mean, state.cov
+        V = oi.shape[0]                                     # slots of this call
         x = m[:3]
         lid, cf = columns(oi)
         lms = m[cf].reshape(V, 2)                           # current estimates
@@ -183,6 +184,7 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         """First sightings (slots ``new`` = 1): add the landmarks to the state. Their rows and
         columns of ``P`` are zero before, so the new blocks are scatter-added."""
         m, P = state.mean, state.cov
+        V = oi.shape[0]
         x = m[:3]
         lid, cf = columns(oi)
         w = new[:, None]
@@ -201,10 +203,12 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         return FilterState(m, P, state.prev_pred, first)
 
     def one_slot(oi, msk, fst, oz, oc):
-        def body(carry, e):                                  # e: one-hot of the slot
+        def body(carry, v):                                  # slot v alone: a one-slot update
             st, nis, dof = carry
-            st, nis1, dof1 = update(st, oi, e * msk * (1.0 - fst), oz, oc)
-            return (augment(st, oi, e * msk * fst, oz, oc), nis + nis1, dof + dof1), None
+            one = lambda a: jax.lax.dynamic_slice_in_dim(a, v, 1)  # noqa: E731
+            o, mk, f, z1, c1 = one(oi), one(msk), one(fst), one(oz), one(oc)
+            st, nis1, dof1 = update(st, o, mk * (1.0 - f), z1, c1)
+            return (augment(st, o, mk * f, z1, c1), nis + nis1, dof + dof1), None
         return body
 
     def step(state, xs):
@@ -213,7 +217,7 @@ def ekf_slam(layout, trial, fej: bool = False, outputs: Callable = default_outpu
         oz, oc = trial.obs_z[oi], trial.obs_cov[oi]
         if sequential:
             (state, nis, dof), _ = jax.lax.scan(one_slot(oi, msk, fst, oz, oc),
-                                                (state, jnp.zeros(()), jnp.zeros(())), jnp.eye(V))
+                                                (state, jnp.zeros(()), jnp.zeros(())), jnp.arange(V))
             return state, outputs(k, state, nis, dof)
         state, nis, dof = update(state, oi, msk * (1.0 - fst) * (1.0 - rp), oz, oc)
         state = augment(state, oi, msk * fst, oz, oc)

@@ -15,7 +15,7 @@ from scipy import stats
 from jaxsam.horizontal.problem import Values, make_problem
 from jaxsam.horizontal import factors as F
 from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve
-from jaxsam.montecarlo.chi2 import anees_bounds, chi2_quantile
+from jaxsam.montecarlo.chi2 import anees_bounds, chi2_ppf, chi2_quantile
 from jaxsam.montecarlo.ekf import ekf_slam, kalman_predict, kalman_update
 from jaxsam.montecarlo.metrics import consistency_summary, pose_nees, point_nees
 from jaxsam.montecarlo.runner import monte_carlo, seed_share
@@ -37,6 +37,19 @@ def test_anees_bounds_match_scipy(n, d):
     lo, hi = anees_bounds(n, d)
     np.testing.assert_allclose([lo, hi], [stats.chi2.ppf(0.025, n * d) / n, stats.chi2.ppf(0.975, n * d) / n],
                                rtol=1e-10)
+
+
+def test_chi2_ppf_floats_and_arrays_match_scipy():
+    # the host-side quantile of the association gates and MR.CLAM's outlier gate
+    q = chi2_ppf(0.999, 2)
+    assert isinstance(q, float)
+    assert q == pytest.approx(stats.chi2.ppf(0.999, 2), rel=1e-12)  # 13.8155...
+    p, d = np.array([0.9, 0.99, 0.999]), np.array([[1], [3]])
+    np.testing.assert_allclose(chi2_ppf(p, d), stats.chi2.ppf(p, d), rtol=1e-10)
+    with pytest.raises(ValueError, match="0 < prob < 1"):
+        chi2_ppf(1.0, 2)
+    # a constant inside a jitted function too
+    assert float(jax.jit(lambda x: x * chi2_ppf(0.95, 4))(1.0)) == pytest.approx(stats.chi2.ppf(0.95, 4), rel=1e-12)
 
 
 def test_bounds_bad_input():
@@ -154,10 +167,12 @@ def _batch_linear_posterior(layout, trial, Sig, Rz, k):
     return x[2 * k - 2:2 * k], C[2 * k - 2:2 * k, 2 * k - 2:2 * k], lm, lmc, seen
 
 
-@pytest.mark.parametrize("fej,repeat", [(False, False), (True, False), (False, True), (True, True)])
-def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat):
+@pytest.mark.parametrize("fej,repeat,sequential", [(False, False, False), (True, False, False), (False, True, False),
+                                                   (True, True, False), (False, True, True)])
+def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat, sequential):
     """Also with a landmark seen several times in the epoch of its first sighting (the
-    first row initialises it, the others update it: the exact posterior uses them all)."""
+    first row initialises it, the others update it: the exact posterior uses them all), and
+    with the slots processed one at a time (``sequential``: exact too for a linear model)."""
     layout, trial, Sig, Rz = _linear_slam(jax.random.PRNGKey(3), repeat_first=repeat)
     if repeat:
         assert np.all(layout.slot_first.sum() == layout.num_landmarks)
@@ -167,7 +182,7 @@ def test_ekf_slam_on_linear_model_equals_exact_posterior(fej, repeat):
     def outputs(k, st, nis, dof):
         return dict(m=st.mean, P=st.cov)
 
-    _, out = jax.jit(lambda t: ekf_slam(layout, t, fej=fej, outputs=outputs))(trial)
+    _, out = jax.jit(lambda t: ekf_slam(layout, t, fej=fej, outputs=outputs, sequential=sequential))(trial)
     for k in (1, 4, 7, layout.num_epochs - 1):
         p, Pp, lm, lmc, seen = _batch_linear_posterior(layout, trial, Sig, Rz, k)
         m, P = np.asarray(out["m"][k - 1]), np.asarray(out["P"][k - 1])
@@ -261,6 +276,25 @@ def _dense_numpy_ekf(layout, trial, fej):
         m, P = update(m, P, rest)
         out.append((m.copy(), P.copy()))
     return out
+
+
+@pytest.mark.parametrize("sequential", [False, True])
+def test_ekf_gate_rejects_an_outlier_and_nothing_else(tiny_bailey, sequential):
+    """One re-observation moved 10 m: the gated EKF equals the ungated EKF run without that
+    row (the gate, the 1 - 1e-9 quantile, rejects nothing else of a consistent simulation)."""
+    sc, trial = tiny_bailey
+    L = sc.layout
+    o = int(np.flatnonzero(L.obs_pose > L.first_seen[L.obs_landmark])[5])   # a re-observation
+    bad = trial._replace(obs_z=trial.obs_z.at[o].add(jnp.array([10.0, 0.0])))
+    keep = np.arange(L.obs_pose.size) != o
+    L2 = make_layout(L.x0, L.landmarks, L.obs_pose[keep], L.obs_landmark[keep], L.num_epochs, L.dt)
+    assert L2.num_landmarks == L.num_landmarks
+    ref_trial = trial._replace(obs_z=trial.obs_z[keep], obs_cov=trial.obs_cov[keep])
+    fin = lambda lay, t, g: ekf_slam(lay, t, sequential=sequential, gate=g)[0].mean  # noqa: E731
+    gate = chi2_ppf(1 - 1e-9, 2)                                            # 41.4, a float
+    gated = jax.jit(lambda t: fin(L, t, gate))(bad)
+    np.testing.assert_allclose(gated, jax.jit(lambda t: fin(L2, t, None))(ref_trial), rtol=0, atol=1e-10)
+    assert np.max(np.abs(np.asarray(jax.jit(lambda t: fin(L, t, None))(bad)) - np.asarray(gated))) > 0.05
 
 
 @pytest.fixture(scope="module")

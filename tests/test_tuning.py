@@ -235,6 +235,9 @@ def test_tune_takes_descent_steps_and_validates(tiny):
                verbose=False)
     assert float(res.params["x"]) == pytest.approx(2.0, abs=1e-6)
     assert res.losses[-1] < res.losses[0] and len(res.history) == res.num_steps + 1
+    assert res.losses[0] == pytest.approx(14.0 / 3.0, rel=1e-12)  # mean (0 - a)^2, read from BFGS's first step
+    assert tune(lambda q, d: (q["x"] - d["a"]) ** 2, {"x": jnp.asarray(0.0)}, data, max_steps=0,
+                verbose=False).losses[0] == pytest.approx(14.0 / 3.0, rel=1e-12)
     q = {"x": jnp.asarray(0.5)}
     f = lambda q, d: (q["x"] - d["a"]) ** 3  # noqa: E731
     assert float(batch_loss(f, q, data, 1)) == pytest.approx(float(batch_loss(f, q, data, None)), rel=1e-14)
@@ -279,7 +282,7 @@ def test_ekf_innovation_nll_gradient_matches_fd():
 @pytest.mark.slow
 def test_ekf_loss_recovers_sigmas_from_3x_off():
     # issue 7 target: loss (c) recovers every sigma with a simulated truth within 15%
-    from jaxsam.experiments.tune import ekf_setup
+    from jaxsam.tuning.fit import ekf_setup
     from jaxsam.tuning import tune
 
     inputs, loss, true, init = ekf_setup(8, 30.0)

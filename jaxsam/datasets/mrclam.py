@@ -21,7 +21,6 @@ on NumPy inputs, results back as NumPy).
 
 from __future__ import annotations
 
-import sys
 import time
 
 import equinox as eqx
@@ -31,6 +30,7 @@ import numpy as np
 
 from ..geometry import between as _between_j, compose, transform_point as _transform_j, wrap_angle
 from ..horizontal.csam import NoiseParams
+from ..log import get_logger
 from ..horizontal.motion import body_increment
 from ..horizontal.problem import check_values
 from ..horizontal.solver import solve as _solve
@@ -45,15 +45,19 @@ __all__ = ["MrclamDataset", "MrclamRobot", "MrclamError", "load_mrclam", "read_t
            "prepare", "rendezvous_rows", "team_measurements", "estimate_noise", "scaled_noise",
            "ate_aligned", "landmark_rmse", "lm_solver", "solve_timed", "solve_gated",
            "local_poses", "world_poses", "points_of", "ekf_slam", "ekf_slam_montecarlo",
-           "ekf_pad", "mc_ekf_pad", "noise_from_residuals", "linked_robots", "CHI2_2_999",
-           "MAX_KEYFRAMES"]
+           "ekf_pad", "mc_ekf_pad", "noise_from_residuals", "linked_robots", "GATE_PROB",
+           "MAX_KEYFRAMES", "ESTIMATORS", "Estimates", "run_estimators"]
 
-CHI2_2_999 = 13.815510557964274  # 0.999 quantile of chi2 with 2 dof
+#: Outlier gate of :func:`solve_gated` and the gated EKF: the chi2(2) quantile at this probability.
+GATE_PROB = 0.999
+_logger = get_logger("mrclam")
 MAX_KEYFRAMES = 200_000  # prepare() refuses more keyframes than this (all robots together)
 
 
 def log(msg: str) -> None:
-    print(f"[mrclam {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+    """A progress line of the pipeline on the ``jaxsam`` logger (stderr through the command
+    line), stamped with the wall-clock time."""
+    _logger.info(f"mrclam {time.strftime('%H:%M:%S')}: {msg}")
 
 
 _SOLVE_NO_ADJOINT = eqx.filter_jit(lambda p, v, s: _solve(p, v, s, adjoint=None))
@@ -515,12 +519,18 @@ def solve_timed(problem, values, solver):
 
 
 def solve_gated(meas, noise, robots, solver, *, poses_local=None, anchors0=None, lm_weight=None,
-                 rdv_weight=None, gate=CHI2_2_999, passes=2, rebuild=None, pad=None, rdv_sigmas=None):
+                 rdv_weight=None, gate=None, passes=2, rebuild=None, pad=None, rdv_sigmas=None):
     """Solve, mask chi2 outliers, solve again; returns (tp, solution, lm_w, rdv_w, seconds, meas).
+
+    ``gate``: rows with chi2 above it are masked (default the chi2(2) quantile at
+    :data:`GATE_PROB`, :func:`jaxsam.montecarlo.chi2.chi2_ppf`).
 
     ``pad``: optional static structure (see :func:`pad_problem`) so that problems of several
     robots share one compiled solve.
     """
+    from ..montecarlo.chi2 import chi2_ppf
+
+    gate = chi2_ppf(GATE_PROB, 2) if gate is None else gate
     t_total = c_total = 0.0
     tp = _padded(team_problem(meas, noise, robots, lm_weight=lm_weight, rdv_weight=rdv_weight,
                               poses_local=poses_local, anchors0=anchors0, rdv_sigmas=rdv_sigmas), pad)
@@ -578,3 +588,6 @@ def world_poses(tp, sol):
 
 
 _log = log   # the old name
+
+
+from ._mrclam_estimators import ESTIMATORS, Estimates, run_estimators  # noqa: E402  (uses the functions above)

@@ -89,21 +89,20 @@ def test_csam_scenario_landmarks_in_vehicle_frame():
 
 @pytest.fixture(scope="module")
 def tiny_huang_sam():
-    from jaxsam.montecarlo.sam import default_linear_solver
     from jaxsam.montecarlo.scenarios import make_scenario
     sc = make_scenario("huang", max_epochs=24)
     trial = jax.jit(sc.simulate)(jax.random.PRNGKey(2))
-    return sc.layout, trial, default_linear_solver(sc.layout, "chain")
+    return sc.layout, trial
 
 
 def test_sam_every_epoch_equals_batch_sam(tiny_huang_sam):
     """Relinearised at every epoch with 3 GN steps, SAM at every epoch is the from-scratch
     LM optimum of the data up to t, with its marginals (sam_at_epochs, dense Cholesky)."""
     from jaxsam.montecarlo.sam import sam_at_epochs, sam_every_epoch
-    L, trial, ls = tiny_huang_sam
+    L, trial = tiny_huang_sam
     ep = np.arange(1, L.num_epochs)
     ref = jax.jit(lambda t: sam_at_epochs(L, t, ep, epoch_batch=1))(trial)
-    r = jax.jit(lambda t: sam_every_epoch(L, t, ls, relinearize_every=1, gn_steps=3))(trial)
+    r = jax.jit(lambda t: sam_every_epoch(L, t, relinearize_every=1, gn_steps=3))(trial)
     assert bool(np.all(r.relinearized))
     np.testing.assert_allclose(r.pose, ref.pose, atol=1e-6)
     np.testing.assert_allclose(r.pose_cov, ref.pose_cov, rtol=1e-4, atol=1e-10)
@@ -125,9 +124,9 @@ def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam):
     import equinox as eqx
     from jaxsam.horizontal.solver import marginal_covariances
     from jaxsam.montecarlo.sam import mask_to_epoch, sam_every_epoch, sam_problem
-    L, trial, ls = tiny_huang_sam
+    L, trial = tiny_huang_sam
     K, M = L.num_epochs, L.num_landmarks
-    r = jax.jit(lambda t: sam_every_epoch(L, t, ls, relinearize_every=1000, gn_steps=1))(trial)
+    r = jax.jit(lambda t: sam_every_epoch(L, t, relinearize_every=1000, gn_steps=1))(trial)
     est = np.concatenate([np.asarray(L.x0)[None], np.asarray(r.pose)])
     lin = np.concatenate([np.asarray(L.x0)[None], np.asarray(compose(jnp.asarray(est[:-1]), trial.increments))])
     first = np.zeros(M, int)

@@ -27,10 +27,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import compose, rotation, transform_point, wrap_angle
+from ..geometry import compose, rotation, transform_point
 from ..horizontal import factors as F
-from ..horizontal.linear import DenseCholesky
-from ..horizontal.problem import Problem, Values, make_problem
+from ..horizontal.linear import DenseCholesky, linearize
+from ..horizontal.problem import Layout, Problem, Values, make_problem
+from ..horizontal.variables import Point2, Pose2
 from ..horizontal.solver import LevenbergMarquardt, marginal_covariances, solve
 
 __all__ = ["sam_problem", "mask_to_epoch", "dead_reckoning_init", "sam_at_epochs", "SamEstimate",
@@ -179,25 +180,33 @@ def sam_at_epochs(layout, trial, epochs, solver=None, keep_poses: bool = False,
 #
 # The filtering marginal of pose t given the data up to t, for every epoch t = 1..K-1, in one
 # ``lax.scan`` over the epochs (vmap-able across runs). Variables are kept as corrections
-# ``delta`` about a linearisation point ``theta_lin``; the carry holds the Gaussian of
-# ``(delta_t, delta_L)`` (pose t and all landmarks) after eliminating poses 0..t-1 in time
-# order, as information ``Lam`` and gradient ``eta`` (cost ``eta^T d + d^T Lam d / 2``).
+# ``delta`` about a linearisation point ``theta_lin``; the carry holds the Gaussian
+# ``N(mu, P)`` of ``(delta_t, delta_L)`` (pose t and all landmarks, ordered by the small
+# :class:`Layout` ``(Pose2: 1, Point2: M)``) after eliminating poses 0..t-1 in time order.
 #
-# Every epoch t (exact for the linearisation point):
-#   1. pose t enters at ``theta_hat_{t-1} (+) z_{t-1}`` (the previous optimum composed with
+# Every epoch t (exact for the linearisation point, covariance form, no factorisation larger
+# than the epoch's observations):
+#   1. pose t enters at ``theta_hat_{t-1} (+) z_{t-1}`` (the previous estimate composed with
 #      the increment), each landmark first seen at t at its first sighting;
-#   2. the motion factor t-1 -> t and the observations of epoch t are linearised at
-#      ``theta_lin`` and added to the Gaussian of ``(delta_{t-1}, delta_t, delta_L)``;
-#   3. ``delta_{t-1}`` is eliminated (Schur complement, ``O(M^2)``), and the Gaussian's mean
-#      and inverse give pose t, the landmarks and their marginal covariances.
+#   2. the motion factor t-1 -> t and the first sightings are added by propagation
+#      (``delta_t = A delta_{t-1} + c + noise``, ``delta_l = G delta_t + c_l + noise``: pose
+#      t-1 is eliminated exactly, since nothing else at t touches it);
+#   3. the other observations of epoch t are one Kalman update of ``(delta_t, delta_L)``.
 # Every ``relinearize_every``-th epoch (and the last), SAM is relinearised: ``gn_steps``
-# Gauss-Newton steps on the whole masked problem of the data up to t, warm-started from the
-# current estimate, each one structured solve (``ChainSchur``: block-tridiagonal pose chain +
-# landmark Schur complement, ``O(K M^2)``); the last step's factorisation gives the step and
-# the marginal covariance of ``(pose t, L)`` together, which restarts the Gaussian at the new
-# linearisation point. ``relinearize_every=1`` is full SAM at every epoch (each epoch a few
-# warm-started GN steps); larger values are iSAM's periodic batch relinearisation (Kaess et
-# al. 2008) with exact incremental updates in between.
+# Gauss-Newton steps on the whole problem of the data up to t, warm-started from the current
+# estimates (every pose at its latest estimate), each one structured elimination specialised
+# to this problem (:func:`_chain_landmark_step`: block-tridiagonal pose chain in time order,
+# the landmarks as a border whose own block is block diagonal; all blocks gathered per epoch
+# and per landmark, no scatter, no ``n x n`` array). The last step's elimination also gives
+# the Gaussian of ``(pose t, L)`` at its linearisation point in closed form (the chain ends at
+# t: ``Cov = [[C_t^-T C_t^-1 + Q S^-1 Q^T, -Q S^-1], [., S^-1]]``, ``Q = C_t^-T W_t``, ``S`` the
+# landmarks' Schur complement), which restarts the incremental steps. ``relinearize_every=1``
+# is full SAM at every epoch (a few warm-started GN steps each); larger values are iSAM's
+# periodic batch relinearisation (Kaess et al. 2008) with exact incremental steps between.
+#
+# Flat vectors of the problem use its :class:`~jaxsam.horizontal.problem.Layout`
+# (``flatten``, ``retract``, ``columns``); the per-epoch and per-landmark block gathers come
+# from the scenario's static slot arrays (the factor graph), computed once with NumPy.
 
 
 def _take(group, idx):
@@ -208,23 +217,187 @@ def _take(group, idx):
                         sel(group.weight)))
 
 
-def _add_delta(poses, d):
-    p = poses + d
-    return p.at[..., 2].set(wrap_angle(p[..., 2]))
+# small dense kernels as elementwise expressions over leading batch axes (XLA fuses them
+# inside the scans; batched LAPACK calls on 3 x 3 blocks would dominate on CPU)
+
+def _mm(A, B):
+    """``A @ B`` for small trailing matrices, as a sum of broadcast products."""
+    return sum(A[..., :, k:k + 1] * B[..., k:k + 1, :] for k in range(A.shape[-1]))
 
 
-def _chain_step_and_cov(ls, problem, values, cols):
-    """One structured factorisation at ``values``: GN step ``-H^-1 g`` and ``H^-1[:, cols]``.
+def _tr(A):
+    return jnp.swapaxes(A, -1, -2)
 
-    The only place that reaches into the structured solver's internals (one factorisation
-    with the gradient and the covariance columns as right-hand sides)."""
-    from ..horizontal.linear import linearize
-    system = ls.build(problem, linearize(problem, values))
-    free = problem.free_mask()
-    n, k = free.shape[0], cols.shape[0]
-    E = jnp.zeros((n, k)).at[cols, jnp.arange(k)].set(1.0) * free[:, None]
-    X = ls.solve_matrix(system, jnp.concatenate([(system.g * free)[:, None], E], 1))
-    return -X[:, 0] * free, X[:, 1:] * free[:, None] * free[cols][None, :]
+
+def _chol3(A):
+    a00, a10, a11 = A[..., 0, 0], A[..., 1, 0], A[..., 1, 1]
+    a20, a21, a22 = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
+    l00 = jnp.sqrt(a00)
+    l10, l20 = a10 / l00, a20 / l00
+    l11 = jnp.sqrt(a11 - l10 * l10)
+    l21 = (a21 - l20 * l10) / l11
+    l22 = jnp.sqrt(a22 - l20 * l20 - l21 * l21)
+    z = jnp.zeros_like(l00)
+    return jnp.stack([jnp.stack([l00, z, z], -1), jnp.stack([l10, l11, z], -1), jnp.stack([l20, l21, l22], -1)], -2)
+
+
+def _lsolve3(C, B):
+    """``C^-1 B``, ``C`` lower triangular ``(..., 3, 3)``, ``B`` ``(..., 3, m)``."""
+    x0 = B[..., 0, :] / C[..., 0, 0, None]
+    x1 = (B[..., 1, :] - C[..., 1, 0, None] * x0) / C[..., 1, 1, None]
+    x2 = (B[..., 2, :] - C[..., 2, 0, None] * x0 - C[..., 2, 1, None] * x1) / C[..., 2, 2, None]
+    return jnp.stack([x0, x1, x2], -2)
+
+
+def _usolve3(C, B):
+    """``C^-T B``, ``C`` lower triangular."""
+    x2 = B[..., 2, :] / C[..., 2, 2, None]
+    x1 = (B[..., 1, :] - C[..., 2, 1, None] * x2) / C[..., 1, 1, None]
+    x0 = (B[..., 0, :] - C[..., 1, 0, None] * x1 - C[..., 2, 0, None] * x2) / C[..., 0, 0, None]
+    return jnp.stack([x0, x1, x2], -2)
+
+
+def _inv3(A):
+    """Inverse of ``(..., 3, 3)`` by the adjugate."""
+    a, b, c = A[..., 0, 0], A[..., 0, 1], A[..., 0, 2]
+    d, e, f = A[..., 1, 0], A[..., 1, 1], A[..., 1, 2]
+    g, h, i = A[..., 2, 0], A[..., 2, 1], A[..., 2, 2]
+    co = [[e * i - f * h, c * h - b * i, b * f - c * e],
+          [f * g - d * i, a * i - c * g, c * d - a * f],
+          [d * h - e * g, b * g - a * h, a * e - b * d]]
+    det = a * co[0][0] + b * co[1][0] + c * co[2][0]
+    return jnp.stack([jnp.stack(r, -1) for r in co], -2) / det[..., None, None]
+
+
+def _inv2(A):
+    a, b, c, d = A[..., 0, 0], A[..., 0, 1], A[..., 1, 0], A[..., 1, 1]
+    det = a * d - b * c
+    return jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2) / det[..., None, None]
+
+
+class _EpochStructure(NamedTuple):
+    """Static gathers of the masked problem (NumPy, from the scenario's layout): the
+    observations of each epoch (slots) and of each landmark, and where the first sighting
+    of each landmark is."""
+
+    slot_obs: np.ndarray      # (K, V) observation rows of each epoch
+    slot_mask: np.ndarray     # (K, V) float
+    slot_first: np.ndarray    # (K, V) float: the first sighting of its landmark
+    slot_lm: np.ndarray       # (K, V) landmark of each slot
+    lm_obs: np.ndarray        # (M, C) observation rows of each landmark
+    lm_mask: np.ndarray       # (M, C) float
+    first_row: np.ndarray     # (M,) observation row of each landmark's first sighting
+    first_seen: np.ndarray    # (M,)
+
+
+def _epoch_structure(layout) -> _EpochStructure:
+    M = layout.num_landmarks
+    obs_lm = np.asarray(layout.obs_landmark, np.int64)
+    first_row = np.zeros(M, np.int64)
+    ids, rows = np.unique(obs_lm, return_index=True)
+    first_row[ids] = rows
+    counts = np.bincount(obs_lm, minlength=M)
+    C = int(counts.max())
+    lm_obs = np.zeros((M, C), np.int64)
+    lm_mask = np.zeros((M, C))
+    order = np.argsort(obs_lm, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    for j in range(M):  # one-off set-up
+        lm_obs[j, :counts[j]] = order[starts[j]:starts[j + 1]]
+        lm_mask[j, :counts[j]] = 1.0
+    slot_obs = np.asarray(layout.slot_obs, np.int64)
+    return _EpochStructure(slot_obs, np.asarray(layout.slot_mask, np.float64),
+                           np.asarray(layout.slot_first, np.float64), obs_lm[slot_obs], lm_obs, lm_mask,
+                           first_row, np.asarray(layout.first_seen, np.int64))
+
+
+def _chain_landmark_blocks(problem, lin, st: _EpochStructure):
+    """The normal equations ``H = A^T A``, ``g = A^T r`` of a problem of :func:`sam_problem`'s
+    structure, in blocks: ``D (K, 3, 3)`` pose diagonal, ``L (K, 3, 3)`` ``H[s, s-1]``, ``E (K,
+    3, M, 2)`` pose-landmark, ``Hll (M, 2, 2)`` landmark diagonal (landmarks couple only
+    through poses), ``gp (K, 3)``, ``gl (M, 2)``. Fixed variables: Jacobian columns zeroed,
+    diagonal 1 (as every linear solver of :mod:`jaxsam.horizontal.linear`)."""
+    (rm, ro, rp, rl), (Jm, Jo, Jp, Jl_) = lin.residuals, lin.jacobians
+    fp = problem.fixed[0]
+    fl = problem.fixed[1]
+    free_p = 1.0 - jnp.asarray(fp, jnp.float64)
+    free_l = 1.0 - jnp.asarray(fl, jnp.float64)
+    K, M = free_p.shape[0], free_l.shape[0]
+    # motion k -> k+1 (sam_problem: between_factors(arange(K-1), arange(1, K)))
+    Ja, Jb = Jm[0] * free_p[:-1, None, None], Jm[1] * free_p[1:, None, None]
+    z1 = jnp.zeros((1, 3, 3))
+    D = jnp.concatenate([_tr(Ja) @ Ja, z1]) + jnp.concatenate([z1, _tr(Jb) @ Jb])
+    L = jnp.concatenate([z1, _tr(Jb) @ Ja])
+    gp = jnp.concatenate([jnp.einsum("kdi,kd->ki", Ja, rm), jnp.zeros((1, 3))]) + \
+        jnp.concatenate([jnp.zeros((1, 3)), jnp.einsum("kdi,kd->ki", Jb, rm)])
+    # observations, gathered per epoch (slots) and per landmark
+    sm = jnp.asarray(st.slot_mask)
+    Jx = Jo[0][st.slot_obs] * (sm * free_p[:, None])[..., None, None]          # (K, V, 2, 3)
+    Jl = Jo[1][st.slot_obs] * (sm * free_l[st.slot_lm])[..., None, None]      # (K, V, 2, 2)
+    r = ro[st.slot_obs] * sm[..., None]
+    D = D + jnp.einsum("kvdi,kvdj->kij", Jx, Jx)
+    gp = gp + jnp.einsum("kvdi,kvd->ki", Jx, r)
+    onehot = (st.slot_lm[..., None] == np.arange(M)).astype(np.float64) * st.slot_mask[..., None]
+    E = jnp.einsum("kvij,kvm->kimj", jnp.einsum("kvdi,kvdj->kvij", Jx, Jl), onehot)
+    lmm = jnp.asarray(st.lm_mask) * free_l[:, None]
+    Jll = Jo[1][st.lm_obs] * lmm[..., None, None]                               # (M, C, 2, 2)
+    Hll = jnp.einsum("mcdi,mcdj->mij", Jll, Jll)
+    gl = jnp.einsum("mcdi,mcd->mi", Jll, ro[st.lm_obs])
+    # masking priors (sam_problem: prior_factors(arange(K)), point_prior_factors(arange(M)))
+    Jp = Jp[0] * free_p[:, None, None]
+    Jq = Jl_[0] * free_l[:, None, None]
+    D = D + _tr(Jp) @ Jp + jnp.eye(3)[None] * (1.0 - free_p)[:, None, None]
+    gp = gp + jnp.einsum("kdi,kd->ki", Jp, rp)
+    Hll = Hll + _tr(Jq) @ Jq + jnp.eye(2)[None] * (1.0 - free_l)[:, None, None]
+    gl = gl + jnp.einsum("kdi,kd->ki", Jq, rl)
+    return D, L, E, Hll, gp, gl
+
+
+def _chain_landmark_step(D, L, E, Hll, gp, gl, t, unroll: int = 2):
+    """Gauss-Newton step ``-H^-1 g`` from the blocks of :func:`_chain_landmark_blocks` and
+    the covariance ``(3 + 2M, 3 + 2M)`` of ``(pose t, landmarks)`` at the same point.
+
+    Block Cholesky along the pose chain in time order (``lax.scan``), landmark columns and
+    the right-hand side carried (``W = Lc^-1 [E, -g]``), the landmarks' Schur complement
+    ``S = Hll - W^T W`` (one GEMM) and its Cholesky. Valid for the pose covariance only when
+    pose t ends its chain (``H[t+1, t] = 0``: the data is up to t)."""
+    K, M = D.shape[0], Hll.shape[0]
+    b = 2 * M
+    ER = jnp.concatenate([E.reshape(K, 3, b), -gp[:, :, None]], 2)
+
+    def fwd(carry, x):
+        Cp, Wp = carry
+        Ds, Ls, ERs = x
+        Mm = _tr(_lsolve3(Cp, _tr(Ls)))       # L_s C_{s-1}^-T
+        C = _chol3(Ds - _mm(Mm, _tr(Mm)))
+        W = _lsolve3(C, ERs - _mm(Mm, Wp))
+        return (C, W), (C, Mm, W)
+
+    _, (C, Mm, W) = jax.lax.scan(fwd, (jnp.eye(3), jnp.zeros((3, b + 1))), (D, L, ER), unroll=unroll)
+    Wb, Y = W[:, :, :b], W[:, :, b]
+    Wf = Wb.reshape(3 * K, b)
+    Hbb = jnp.einsum("mij,mn->minj", Hll, jnp.eye(M)).reshape(b, b)
+    S = Hbb - Wf.T @ Wf
+    cf = jax.scipy.linalg.cho_factor(S, lower=True)
+    xl = jax.scipy.linalg.cho_solve(cf, -gl.reshape(b) - Wf.T @ Y.reshape(3 * K))
+    Z = (Y - jnp.einsum("kib,b->ki", Wb, xl))[:, :, None]
+    Mnext = jnp.concatenate([Mm[1:], jnp.zeros((1, 3, 3))])
+
+    def bwd(xn, x):
+        Cs, Mn, Zs = x
+        xs = _usolve3(Cs, Zs - _mm(_tr(Mn), xn))
+        return xs, xs
+
+    _, xp = jax.lax.scan(bwd, jnp.zeros((3, 1)), (C, Mnext, Z), reverse=True, unroll=unroll)
+    Sinv = jax.scipy.linalg.cho_solve(cf, jnp.eye(b))
+    Sinv = 0.5 * (Sinv + Sinv.T)
+    Ct = jax.lax.dynamic_index_in_dim(C, t, keepdims=False)
+    Q = _usolve3(Ct, jax.lax.dynamic_index_in_dim(Wb, t, keepdims=False))     # (A^-1 E)_t
+    Ci = _lsolve3(Ct, jnp.eye(3))
+    QS = Q @ Sinv
+    Pxx = _tr(Ci) @ Ci + QS @ Q.T
+    P = jnp.block([[0.5 * (Pxx + Pxx.T), -QS], [-QS.T, Sinv]])
+    return xp[:, :, 0], xl.reshape(M, 2), P
 
 
 class SamFilterEstimate(NamedTuple):
@@ -245,120 +418,124 @@ class SamFilterEstimate(NamedTuple):
     poses: jax.Array
 
 
-def sam_every_epoch(layout, trial, linear_solver, *, relinearize_every: int = 1,
+def sam_every_epoch(layout, trial, linear_solver=None, *, relinearize_every: int = 1,
                     gn_steps: int = 2) -> SamFilterEstimate:
     """SAM with the data up to ``t`` at every epoch ``t`` (see the comment block above).
 
-    ``linear_solver``: :class:`jaxsam.horizontal.structured.ChainSchur` of the masked problem
-    (:func:`default_linear_solver` ``(layout, "chain")``, built outside ``jit``). Jit- and
-    vmap-able over ``trial``; static shapes, one ``lax.scan`` over the epochs.
+    ``linear_solver``: must be ``None``: the elimination is specialised to the problem's
+    chain-plus-landmarks structure (the earlier ``ChainSchur`` argument is gone). Jit- and vmap-able over ``trial``; static
+    shapes, one ``lax.scan`` over the epochs; a relinearisation is a ``lax.cond`` on the
+    (unbatched) epoch, so under ``vmap`` across runs it stays a branch.
     """
     if relinearize_every < 1 or gn_steps < 1:
         raise ValueError(f"sam_every_epoch: relinearize_every and gn_steps must be >= 1, "
                          f"got {relinearize_every}, {gn_steps}")
+    if linear_solver is not None:
+        raise ValueError("sam_every_epoch: linear_solver must be None (the elimination is built in)")
     problem, init = sam_problem(layout, trial)
-    ls = linear_solver
-    K, M = layout.num_epochs, layout.num_landmarks
-    nb = 3 + 2 * M
+    lay = problem.layout
+    K, M = lay.count(Pose2), lay.count(Point2)
+    gauss = Layout((Pose2, Point2), (1, M))            # the Gaussian's (pose t, L) ordering
+    nb = gauss.num_variables
+    # its column ranges (contiguous: static slices, not gathers)
+    xcol = slice(gauss.offsets[gauss.position(Pose2)], gauss.offsets[gauss.position(Pose2)] + Pose2.dim)
+    lcol = slice(gauss.offsets[gauss.position(Point2)], gauss.offsets[gauss.position(Point2)] + Point2.dim * M)
+    st = _epoch_structure(layout)
     g_motion, g_obs = problem.groups[0], problem.groups[1]
-    first_row = np.zeros(M, np.int64)
-    ids, rows = np.unique(np.asarray(layout.obs_landmark), return_index=True)
-    first_row[ids] = rows
-    first_row = jnp.asarray(first_row)
-    first_seen = jnp.asarray(layout.first_seen)
-    slot_obs = jnp.asarray(layout.slot_obs)
-    slot_mask = jnp.asarray(layout.slot_mask, dtype=jnp.float64)
-    obs_lm = jnp.asarray(layout.obs_landmark)
-    lm_cols = 3 * K + jnp.arange(2 * M)
+    eye2M = jnp.eye(M)
 
-    slot_first = jnp.asarray(layout.slot_first, dtype=jnp.float64)
-    eye2 = jnp.eye(2)
+    def split(v):
+        d = gauss.unflatten(v)
+        return d.poses[0], d.points
 
-    def cheap(t, lin, P, mu):
-        """Steps 1-3 for epoch t in covariance form (exact at the linearisation point):
-        ``(delta_{t-1}, delta_L) ~ N(mu, P)`` becomes ``(delta_t, delta_L)``."""
-        poses, pts = lin
-        # 1-2a. motion t-1 -> t: r + Ja d_{t-1} + Jb d_t = n  =>  d_t = A d_{t-1} + c + noise
-        xt = compose(_add_delta(poses[t - 1], mu[:3]), trial.increments[t - 1])
+    def incremental(t, poses, pts, P, mu):
+        """Steps 1-3 for epoch t: ``(delta_{t-1}, delta_L) ~ N(mu, P)`` becomes ``(delta_t, delta_L)``."""
+        mx, ml = split(mu)
+        # 1-2a. motion t-1 -> t: r + Ja d_{t-1} + Jb d_t = n  =>  d_t = A d_{t-1} + c + Jb^-1 n
+        prev = Pose2.retract(poses[t - 1], mx)
+        xt = compose(prev, trial.increments[t - 1])
         poses = poses.at[t].set(xt)
-        r, (Ja, Jb) = _take(g_motion, jnp.reshape(t - 1, (1,))).linearize(poses, pts)
-        Jbi = jnp.linalg.inv(Jb[0])
+        r, (Ja, Jb) = _take(g_motion, jnp.reshape(t - 1, (1,))).linearize(Values(poses, pts))
+        Jbi = _inv3(Jb[0])
         A = -Jbi @ Ja[0]
-        Pt = A @ P[:3, :]
-        P = P.at[:3, :].set(Pt).at[:, :3].set(Pt.T).at[:3, :3].set(A @ P[:3, :3] @ A.T + Jbi @ Jbi.T)
-        mu = mu.at[:3].set(A @ mu[:3] - Jbi @ r[0])
-        # 2b. landmarks first seen at t: d_l = G d_t + c_l + noise from their first sighting
-        idx = slot_obs[t]
-        pts = jnp.where((first_seen == t)[:, None], transform_point(xt[None], trial.obs_z[first_row]), pts)
-        ro, (Jx, Jl) = _take(g_obs, idx).linearize(poses, pts)
-        f = slot_first[t] * slot_mask[t]                       # (V,) initialising slots
-        Jli = jnp.linalg.inv(Jl + (1.0 - f)[:, None, None] * eye2[None])
-        G = -Jli @ Jx * f[:, None, None]                        # (V, 2, 3)
-        c = 3 + 2 * obs_lm[idx][:, None] + jnp.arange(2)[None, :]   # (V, 2) rows in P
-        nmask = jnp.zeros(nb).at[c.reshape(-1)].max(jnp.repeat(f, 2))
-        S = jnp.zeros((nb, 3)).at[c.reshape(-1)].add(G.reshape(-1, 3))
-        keep = 1.0 - nmask
-        X = keep[:, None] * P + S @ P[:3, :]
-        N = jnp.zeros((nb, nb)).at[c[:, :, None], c[:, None, :]].add(
-            f[:, None, None] * jnp.einsum("vij,vkj->vik", Jli, Jli))
-        P = X * keep[None, :] + X[:, :3] @ S.T + N
-        mu = keep * mu + S @ mu[:3] + jnp.zeros(nb).at[c.reshape(-1)].add(
-            (-jnp.einsum("vij,vj->vi", Jli, ro) * f[:, None]).reshape(-1))
-        # 3. Kalman update with the other observations of epoch t (y = -r = J d + n)
-        u = slot_mask[t] * (1.0 - slot_first[t])
-        Jx, Jl, ro = Jx * u[:, None, None], Jl * u[:, None, None], ro * u[:, None]
-        HP = jnp.einsum("vdi,in->vdn", Jx, P[:3, :]) + jnp.einsum("vdj,vjn->vdn", Jl, P[c, :])  # (V, 2, nb)
+        Pt = A @ P[xcol, :]
+        P = P.at[xcol, :].set(Pt).at[:, xcol].set(Pt.T)
+        P = P.at[xcol, xcol].set(Pt[:, xcol] @ A.T + Jbi @ Jbi.T)
+        mu = mu.at[xcol].set(A @ mx - Jbi @ r[0])
+        poses = poses.at[t - 1].set(prev)       # pose t-1 is no longer linearised: keep its estimate
+        # 2b. landmarks first seen at t: d_l = G d_t + c_l + Jl^-1 n from their first sighting
+        idx = jnp.asarray(st.slot_obs)[t]
+        fresh = jnp.asarray(st.first_seen) == t
+        pts = jnp.where(fresh[:, None], transform_point(xt[None], trial.obs_z[st.first_row]), pts)
+        ro, (Jx, Jl) = _take(g_obs, idx).linearize(Values(poses, pts))
+        mask, first = jnp.asarray(st.slot_mask)[t], jnp.asarray(st.slot_first)[t]
+        onehot = (jnp.asarray(st.slot_lm)[t][:, None] == jnp.arange(M)[None, :]).astype(jnp.float64) * mask[:, None]
+        f = first * mask
+        Jli = _inv2(Jl + (1.0 - f)[:, None, None] * jnp.eye(2)[None])
+        G = -Jli @ Jx
+        Of = onehot * f[:, None]                                          # (V, M)
+        fl = jnp.sum(Of, 0)
+        S = jnp.zeros((nb, 3)).at[lcol].set(jnp.einsum("vm,vab->mab", Of, G).reshape(2 * M, 3))
+        keep = jnp.ones(nb).at[lcol].set(jnp.repeat(1.0 - fl, 2))
+        N = jnp.einsum("vm,vab->mab", Of, Jli @ _tr(Jli))
+        N = jnp.zeros((nb, nb)).at[lcol, lcol].set(
+            jnp.einsum("mab,mn->manb", N, eye2M).reshape(2 * M, 2 * M))
+        X = keep[:, None] * P + S @ P[xcol, :]
+        P = X * keep[None, :] + X[:, xcol] @ S.T + N
+        cl = jnp.einsum("vm,va->ma", Of, -jnp.einsum("vij,vj->vi", Jli, ro))
+        mu = keep * mu + S @ mu[xcol] + jnp.zeros(nb).at[lcol].set(cl.reshape(-1))
+        # 3. Kalman update with the other observations of epoch t (y = -r = H d + n)
+        u = mask * (1.0 - first)
         V2 = 2 * idx.shape[0]
-        HP = HP.reshape(V2, nb)
-        cf = c.reshape(-1)
-        Jxf = Jx.reshape(V2, 3)
-        # S = H P H^T + I: H has a pose block (columns 0:3) and a landmark block per slot
-        HPH = HP[:, :3] @ Jxf.T + jnp.einsum("avj,vbj->avb", HP[:, cf].reshape(V2, -1, 2), Jl).reshape(V2, V2)
-        Sm = HPH + jnp.eye(V2)
-        Sm = 0.5 * (Sm + Sm.T)
-        innov = -ro.reshape(-1) - (jnp.einsum("vdi,i->vd", Jx, mu[:3]) + jnp.einsum("vdj,vj->vd", Jl, mu[c])).reshape(-1)
-        cs = jax.scipy.linalg.cho_factor(Sm, lower=True)
-        Kt = jax.scipy.linalg.cho_solve(cs, HP)                 # (V2, nb) = S^-1 H P
+        H = jnp.zeros((V2, nb)).at[:, xcol].set((Jx * u[:, None, None]).reshape(V2, 3))
+        H = H.at[:, lcol].set(jnp.einsum("vm,vab->vamb", onehot * u[:, None], Jl).reshape(V2, 2 * M))
+        HP = H @ P
+        Sm = HP @ H.T + jnp.eye(V2)
+        innov = -(ro * u[:, None]).reshape(-1) - H @ mu
+        cs = jax.scipy.linalg.cho_factor(0.5 * (Sm + Sm.T), lower=True)
+        Kt = jax.scipy.linalg.cho_solve(cs, HP)                          # S^-1 H P
         mu = mu + Kt.T @ innov
         P = P - HP.T @ Kt
-        P = 0.5 * (P + P.T)
-        return (poses, pts), P, mu
+        return poses, pts, 0.5 * (P + P.T), mu
 
-    def relin(t, lin, mu):
-        """Gauss-Newton on the masked problem of the data up to t, from the current estimate."""
-        poses, pts = lin
-        v = Values(poses.at[t].set(_add_delta(poses[t], mu[:3])), pts + mu[3:].reshape(M, 2))
+    def relinearize(t, poses, pts, mu):
+        """``gn_steps`` Gauss-Newton steps on the problem of the data up to t from the current
+        estimates; the last one's elimination restarts the Gaussian."""
+        mx, ml = split(mu)
+        v = Values(poses.at[t].set(Pose2.retract(poses[t], mx)), Point2.retract(pts, ml))
         p = mask_to_epoch(problem, layout, t)
-        cols = jnp.concatenate([3 * t + jnp.arange(3), lm_cols])
 
-        def gn(_, v):
-            step, _ = _chain_step_and_cov(ls, p, v, cols[:0])
-            return Values(_add_delta(v.poses, step[:3 * K].reshape(K, 3)), v.points + step[3 * K:].reshape(M, 2))
+        def step(v):
+            dp, dl, P = _chain_landmark_step(*_chain_landmark_blocks(p, linearize(p, v), st), t)
+            return lay.flatten(Values(dp, dl)), P
 
-        v = jax.lax.fori_loop(0, gn_steps - 1, gn, v)
-        step, C = _chain_step_and_cov(ls, p, v, cols)
-        P = C[cols]
-        return (v.poses, v.points), 0.5 * (P + P.T), step[cols], step
+        v = jax.lax.fori_loop(0, gn_steps - 1, lambda _, v: lay.retract(v, step(v)[0]), v)
+        delta, P = step(v)
+        moved = lay.retract(v, delta)
+        d = lay.unflatten(delta)
+        mu = jnp.zeros(nb).at[xcol].set(d.poses[t]).at[lcol].set(d.points.reshape(-1))
+        # the Gaussian is about v (pose t, L); earlier poses keep their newest estimate
+        poses = jnp.where((jnp.arange(K) < t)[:, None], moved.poses, v.poses)
+        return poses, v.points, P, mu, moved.poses
 
     def body(carry, t):
-        lin, P, mu, _ = carry
-        lin, P, mu = cheap(t, lin, P, mu)
+        poses, pts, P, mu, smoothed = carry
+        poses, pts, P, mu = incremental(t, poses, pts, P, mu)
         do = (t % relinearize_every == 0) | (t == K - 1)
-        lin, P, mu, step = jax.lax.cond(do, lambda _: relin(t, lin, mu),
-                                        lambda _: (lin, P, mu, jnp.zeros(3 * K + 2 * M)), None)
-        pose = _add_delta(lin[0][t], mu[:3])
-        pts = lin[1] + mu[3:].reshape(M, 2)
-        lc = P[3:, 3:].reshape(M, 2, M, 2)[jnp.arange(M), :, jnp.arange(M), :]
-        return (lin, P, mu, step), (pose, P[:3, :3], pts, lc, do)
+        poses, pts, P, mu, smoothed = jax.lax.cond(
+            do, lambda: relinearize(t, poses, pts, mu), lambda: (poses, pts, P, mu, smoothed))
+        mx, ml = split(mu)
+        lc = jnp.einsum("mamb->mab", P[lcol, lcol].reshape(M, 2, M, 2))
+        return (poses, pts, P, mu, smoothed), (Pose2.retract(poses[t], mx), P[xcol, xcol],
+                                               Point2.retract(pts, ml), lc, do)
 
-    P0 = jnp.zeros((nb, nb)).at[3:, 3:].set(jnp.eye(2 * M))   # pose 0 known; unseen landmarks: unit
-    carry0 = ((init.poses, init.points), P0, jnp.zeros(nb), jnp.zeros(3 * K + 2 * M))
-    (lin, _, _, step), (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
-    smoothed = _add_delta(lin[0], step[:3 * K].reshape(K, 3))
+    P0 = jnp.zeros((nb, nb)).at[lcol, lcol].set(jnp.eye(2 * M))   # pose 0 known; unseen landmarks: unit
+    carry0 = (init.poses, init.points, P0, jnp.zeros(nb), init.poses)
+    (_, _, _, _, smoothed), (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
     return SamFilterEstimate(pose, pc, pts, lc, do, smoothed)
 
 
-def sam_every_epoch_trial(layout, trial, linear_solver, *, relinearize_every: int = 1,
+def sam_every_epoch_trial(layout, trial, linear_solver=None, *, relinearize_every: int = 1,
                           gn_steps: int = 2) -> dict:
     """Per-epoch metrics of :func:`sam_every_epoch` (the entries of the filters' trial
     functions, at every epoch ``1..K-1``), plus ``ate_smoothed`` and RPE of the final
@@ -384,9 +561,7 @@ def sam_every_epoch_trial(layout, trial, linear_solver, *, relinearize_every: in
 
 def make_sam_every_epoch_fn(scenario, linear_solver=None, *, relinearize_every: int = 1, gn_steps: int = 2):
     """``key -> metrics`` of :func:`sam_every_epoch_trial` on ``scenario`` (a
-    :class:`jaxsam.montecarlo.scenarios.SlamScenario`); the chain solver is built here when
-    not given (outside ``jit``)."""
+    :class:`jaxsam.montecarlo.scenarios.SlamScenario`)."""
     layout = scenario.layout
-    ls = default_linear_solver(layout, "chain") if linear_solver is None else linear_solver
-    return lambda key: sam_every_epoch_trial(layout, scenario.simulate(key), ls,
+    return lambda key: sam_every_epoch_trial(layout, scenario.simulate(key), None,
                                              relinearize_every=relinearize_every, gn_steps=gn_steps)

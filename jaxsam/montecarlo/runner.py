@@ -27,7 +27,10 @@ CPU: XLA's intra-op thread pool buys nothing on these small matrices and, on a s
 (overloaded) machine, its spin-waits made a Bailey EKF batch 5-100x slower run to run.
 :func:`configure_cpu` (call before JAX starts its backend; ``jaxsam consistency`` does)
 turns it off and exposes one host device per core instead, so the cores are used through
-the sharded batch axis.
+the sharded batch axis. It also limits OpenBLAS to one thread (:func:`limit_blas_threads`):
+JAX's CPU LAPACK calls (Cholesky solves, ``lapack_dtrsm``) run on scipy's OpenBLAS, whose
+own thread pool made one ``cho_solve`` of a 20 x 20 system with 79 right-hand sides take
+16 ms instead of 0.03 ms on the shared 2-core machine under load (measured 2026-12-17).
 
 Progress: a ``tqdm`` bar over batches (stderr) on process 0.
 """
@@ -44,7 +47,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-__all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult", "configure_cpu", "init_distributed"]
+__all__ = ["run_keys", "monte_carlo", "seed_share", "MonteCarloResult", "configure_cpu", "init_distributed",
+           "limit_blas_threads"]
 
 
 def run_keys(base_key, seeds):
@@ -70,9 +74,40 @@ class MonteCarloResult(dict):
     runs_timed: int = 0
 
 
+def limit_blas_threads(num_threads: int = 1) -> list:
+    """Set the thread count of every OpenBLAS loaded in this process (numpy's, and scipy's,
+    which serves JAX's CPU LAPACK calls) to ``num_threads``, and ``OPENBLAS_NUM_THREADS`` for
+    libraries loaded later and child processes. Works after the libraries are loaded (the
+    environment variable alone does not: numpy and scipy read it when first imported).
+    Returns the libraries changed (empty where ``/proc/self/maps`` is not available)."""
+    import ctypes
+
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", str(int(num_threads)))
+    try:
+        with open("/proc/self/maps") as f:
+            paths = sorted({ln.split()[-1] for ln in f if "openblas" in ln.lower() and ".so" in ln.split()[-1]})
+    except OSError:
+        return []
+    done = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
+                     "openblas_set_num_threads", "openblas_set_num_threads64_"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(int(num_threads)))
+                done.append(os.path.basename(path))
+                break
+    return done
+
+
 def configure_cpu(num_devices: int | None = None, single_thread: bool = True) -> str:
     """Set ``XLA_FLAGS`` for Monte Carlo on CPU: ``num_devices`` host devices (default: the
-    cores this process may use) and, with ``single_thread``, no intra-op thread pool.
+    cores this process may use) and, with ``single_thread``, no intra-op thread pool and
+    one OpenBLAS thread (:func:`limit_blas_threads`, done even after JAX has started).
 
     Only possible before JAX initialises its backend and only where ``XLA_FLAGS`` does not
     already choose a device count; returns a line saying what was done (for the log).
@@ -80,6 +115,8 @@ def configure_cpu(num_devices: int | None = None, single_thread: bool = True) ->
     from jax._src import xla_bridge
 
     flags = os.environ.get("XLA_FLAGS", "")
+    if single_thread:
+        limit_blas_threads(1)
     if xla_bridge.backends_are_initialized():
         return f"configure_cpu: JAX already started, kept {jax.device_count()} device(s) (XLA_FLAGS={flags!r})"
     if "xla_force_host_platform_device_count" in flags:

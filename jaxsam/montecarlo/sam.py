@@ -432,6 +432,23 @@ def sam_every_epoch(layout, trial, linear_solver=None, *, relinearize_every: int
                          f"got {relinearize_every}, {gn_steps}")
     if linear_solver is not None:
         raise ValueError("sam_every_epoch: linear_solver must be None (the elimination is built in)")
+    K = layout.num_epochs
+    incremental, relinearize, output, carry0 = _every_epoch_steps(layout, trial, gn_steps)
+
+    def body(carry, t):
+        carry = incremental(t, carry)
+        do = (t % relinearize_every == 0) | (t == K - 1)
+        carry = jax.lax.cond(do, lambda: relinearize(t, carry), lambda: carry)
+        return carry, output(t, carry) + (do,)
+
+    carry, (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
+    return SamFilterEstimate(pose, pc, pts, lc, do, carry[4])
+
+
+def _every_epoch_steps(layout, trial, gn_steps):
+    """The pieces of :func:`sam_every_epoch` for one trial: ``incremental(t, carry)``,
+    ``relinearize(t, carry)``, ``output(t, carry)`` and the initial carry ``(poses, points,
+    P, mu, smoothed)``."""
     problem, init = sam_problem(layout, trial)
     lay = problem.layout
     K, M = lay.count(Pose2), lay.count(Point2)
@@ -448,8 +465,9 @@ def sam_every_epoch(layout, trial, linear_solver=None, *, relinearize_every: int
         d = gauss.unflatten(v)
         return d.poses[0], d.points
 
-    def incremental(t, poses, pts, P, mu):
+    def incremental(t, carry):
         """Steps 1-3 for epoch t: ``(delta_{t-1}, delta_L) ~ N(mu, P)`` becomes ``(delta_t, delta_L)``."""
+        poses, pts, P, mu, smoothed = carry
         mx, ml = split(mu)
         # 1-2a. motion t-1 -> t: r + Ja d_{t-1} + Jb d_t = n  =>  d_t = A d_{t-1} + c + Jb^-1 n
         prev = Pose2.retract(poses[t - 1], mx)
@@ -496,11 +514,12 @@ def sam_every_epoch(layout, trial, linear_solver=None, *, relinearize_every: int
         Kt = jax.scipy.linalg.cho_solve(cs, HP)                          # S^-1 H P
         mu = mu + Kt.T @ innov
         P = P - HP.T @ Kt
-        return poses, pts, 0.5 * (P + P.T), mu
+        return poses, pts, 0.5 * (P + P.T), mu, smoothed
 
-    def relinearize(t, poses, pts, mu):
+    def relinearize(t, carry):
         """``gn_steps`` Gauss-Newton steps on the problem of the data up to t from the current
         estimates; the last one's elimination restarts the Gaussian."""
+        poses, pts, _, mu, _ = carry
         mx, ml = split(mu)
         v = Values(poses.at[t].set(Pose2.retract(poses[t], mx)), Point2.retract(pts, ml))
         p = mask_to_epoch(problem, layout, t)
@@ -518,21 +537,14 @@ def sam_every_epoch(layout, trial, linear_solver=None, *, relinearize_every: int
         poses = jnp.where((jnp.arange(K) < t)[:, None], moved.poses, v.poses)
         return poses, v.points, P, mu, moved.poses
 
-    def body(carry, t):
-        poses, pts, P, mu, smoothed = carry
-        poses, pts, P, mu = incremental(t, poses, pts, P, mu)
-        do = (t % relinearize_every == 0) | (t == K - 1)
-        poses, pts, P, mu, smoothed = jax.lax.cond(
-            do, lambda: relinearize(t, poses, pts, mu), lambda: (poses, pts, P, mu, smoothed))
+    def output(t, carry):
+        poses, pts, P, mu, _ = carry
         mx, ml = split(mu)
         lc = jnp.einsum("mamb->mab", P[lcol, lcol].reshape(M, 2, M, 2))
-        return (poses, pts, P, mu, smoothed), (Pose2.retract(poses[t], mx), P[xcol, xcol],
-                                               Point2.retract(pts, ml), lc, do)
+        return Pose2.retract(poses[t], mx), P[xcol, xcol], Point2.retract(pts, ml), lc
 
     P0 = jnp.zeros((nb, nb)).at[lcol, lcol].set(jnp.eye(2 * M))   # pose 0 known; unseen landmarks: unit
-    carry0 = (init.poses, init.points, P0, jnp.zeros(nb), init.poses)
-    (_, _, _, _, smoothed), (pose, pc, pts, lc, do) = jax.lax.scan(body, carry0, jnp.arange(1, K))
-    return SamFilterEstimate(pose, pc, pts, lc, do, smoothed)
+    return incremental, relinearize, output, (init.poses, init.points, P0, jnp.zeros(nb), init.poses)
 
 
 def sam_every_epoch_trial(layout, trial, linear_solver=None, *, relinearize_every: int = 1,

@@ -95,10 +95,13 @@ def tiny_huang_sam():
     return sc.layout, trial
 
 
-def test_sam_every_epoch_equals_batch_sam(tiny_huang_sam):
+def test_sam_every_epoch_equals_batch_sam(tiny_huang_sam, monkeypatch):
     """Relinearised at every epoch with 3 GN steps, SAM at every epoch is the from-scratch
-    LM optimum of the data up to t, with its marginals (sam_at_epochs, dense Cholesky)."""
+    LM optimum of the data up to t, with its marginals (sam_at_epochs, dense Cholesky).
+    Blocks of 5 poses in the landmarks' Schur complement (several blocks, some after t)."""
+    from jaxsam.montecarlo import sam as S
     from jaxsam.montecarlo.sam import sam_at_epochs, sam_every_epoch
+    monkeypatch.setattr(S, "_CHUNK", 5)
     L, trial = tiny_huang_sam
     ep = np.arange(1, L.num_epochs)
     ref = jax.jit(lambda t: sam_at_epochs(L, t, ep, epoch_batch=1))(trial)
@@ -113,7 +116,7 @@ def test_sam_every_epoch_equals_batch_sam(tiny_huang_sam):
                                np.where(seen[..., None, None], ref.landmark_cov, 0), rtol=1e-4, atol=1e-10)
 
 
-def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam):
+def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam, monkeypatch):
     """Between relinearisations, epoch t's estimate and covariance are one Gauss-Newton step
     of the whole problem up to t at the linearisation points (rebuilt here from the outputs:
     pose s enters at pose_{s-1} (+) z_{s-1}, a landmark at its first sighting from there),
@@ -124,6 +127,8 @@ def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam):
     import equinox as eqx
     from jaxsam.horizontal.solver import marginal_covariances
     from jaxsam.montecarlo.sam import mask_to_epoch, sam_every_epoch, sam_problem
+    from jaxsam.montecarlo import sam as S
+    monkeypatch.setattr(S, "_CHUNK", 7)
     L, trial = tiny_huang_sam
     K, M = L.num_epochs, L.num_landmarks
     r = jax.jit(lambda t: sam_every_epoch(L, t, relinearize_every=1000, gn_steps=1))(trial)

@@ -288,6 +288,11 @@ class _EpochStructure(NamedTuple):
     lm_mask: np.ndarray       # (M, C) float
     first_row: np.ndarray     # (M,) observation row of each landmark's first sighting
     first_seen: np.ndarray    # (M,)
+    order: np.ndarray         # (M,) landmarks by first sighting (the Schur complement's order)
+    chunks: tuple             # ((first pose, end pose, landmarks seen by then), ...) static
+
+
+_CHUNK = 32   # poses per block of the landmarks' Schur complement (one GEMM each)
 
 
 def _epoch_structure(layout) -> _EpochStructure:
@@ -306,9 +311,14 @@ def _epoch_structure(layout) -> _EpochStructure:
         lm_obs[j, :counts[j]] = order[starts[j]:starts[j + 1]]
         lm_mask[j, :counts[j]] = 1.0
     slot_obs = np.asarray(layout.slot_obs, np.int64)
+    first_seen = np.asarray(layout.first_seen, np.int64)
+    order = np.argsort(first_seen, kind="stable")
+    K = slot_obs.shape[0]
+    chunks = tuple((a, min(a + _CHUNK, K), int(np.sum(first_seen < min(a + _CHUNK, K))))
+                   for a in range(0, K, _CHUNK))
     return _EpochStructure(slot_obs, np.asarray(layout.slot_mask, np.float64),
                            np.asarray(layout.slot_first, np.float64), obs_lm[slot_obs], lm_obs, lm_mask,
-                           first_row, np.asarray(layout.first_seen, np.int64))
+                           first_row, first_seen, order, chunks)
 
 
 def _chain_landmark_blocks(problem, lin, st: _EpochStructure):
@@ -337,8 +347,12 @@ def _chain_landmark_blocks(problem, lin, st: _EpochStructure):
     r = ro[st.slot_obs] * sm[..., None]
     D = D + jnp.einsum("kvdi,kvdj->kij", Jx, Jx)
     gp = gp + jnp.einsum("kvdi,kvd->ki", Jx, r)
-    onehot = (st.slot_lm[..., None] == np.arange(M)).astype(np.float64) * st.slot_mask[..., None]
-    E = jnp.einsum("kvij,kvm->kimj", jnp.einsum("kvdi,kvdj->kvij", Jx, Jl), onehot)
+    # E[k, :, j, :] = sum of Jx^T Jl over the slots of epoch k on landmark j: a scatter-add on
+    # static indices (under vmap the runs are its window: one pass, no per-run indices)
+    kk = np.repeat(np.arange(K), st.slot_lm.shape[1])
+    E = jnp.zeros((K, M, 3, 2)).at[kk, st.slot_lm.reshape(-1)].add(
+        jnp.einsum("kvdi,kvdj->kvij", Jx, Jl).reshape(-1, 3, 2))
+    E = jnp.transpose(E, (0, 2, 1, 3))
     lmm = jnp.asarray(st.lm_mask) * free_l[:, None]
     Jll = Jo[1][st.lm_obs] * lmm[..., None, None]                               # (M, C, 2, 2)
     Hll = jnp.einsum("mcdi,mcdj->mij", Jll, Jll)
@@ -353,33 +367,62 @@ def _chain_landmark_blocks(problem, lin, st: _EpochStructure):
     return D, L, E, Hll, gp, gl
 
 
-def _chain_landmark_step(D, L, E, Hll, gp, gl, t, unroll: int = 2):
+def _chain_landmark_step(D, L, E, Hll, gp, gl, t, st: _EpochStructure):
     """Gauss-Newton step ``-H^-1 g`` from the blocks of :func:`_chain_landmark_blocks` and
     the covariance ``(3 + 2M, 3 + 2M)`` of ``(pose t, landmarks)`` at the same point.
 
-    Block Cholesky along the pose chain in time order (``lax.scan``), landmark columns and
-    the right-hand side carried (``W = Lc^-1 [E, -g]``), the landmarks' Schur complement
-    ``S = Hll - W^T W`` (one GEMM) and its Cholesky. Valid for the pose covariance only when
-    pose t ends its chain (``H[t+1, t] = 0``: the data is up to t)."""
+    Block Cholesky along the pose chain in time order (``lax.scan`` of 3 x 3 kernels), then
+    ``W = Lc^-1 [E, -g]`` (the landmark columns and the right-hand side), the landmarks'
+    Schur complement ``S = Hll - W^T W`` and its Cholesky. ``W`` is a staircase: pose s only
+    reaches the landmarks seen by s, and poses after t (no data) give 0. So with the
+    landmarks in first-sighting order, ``W`` is computed in blocks of ``_CHUNK`` poses, each
+    only as wide as the landmarks seen by its end and skipped (a branch) after t, and each
+    adds one GEMM to ``S``. Valid for the pose covariance only when pose t ends its chain
+    (``H[t+1, t] = 0``: the data is up to t)."""
     K, M = D.shape[0], Hll.shape[0]
     b = 2 * M
-    ER = jnp.concatenate([E.reshape(K, 3, b), -gp[:, :, None]], 2)
+    o = st.order
+    El = E[:, :, o].reshape(K, 3, b)
 
-    def fwd(carry, x):
-        Cp, Wp = carry
-        Ds, Ls, ERs = x
+    def chain(Cp, x):
+        Ds, Ls = x
         Mm = _tr(_lsolve3(Cp, _tr(Ls)))       # L_s C_{s-1}^-T
         C = _chol3(Ds - _mm(Mm, _tr(Mm)))
-        W = _lsolve3(C, ERs - _mm(Mm, Wp))
-        return (C, W), (C, Mm, W)
+        return C, (C, Mm)
 
-    _, (C, Mm, W) = jax.lax.scan(fwd, (jnp.eye(3), jnp.zeros((3, b + 1))), (D, L, ER), unroll=unroll)
+    _, (C, Mm) = jax.lax.scan(chain, jnp.eye(3), (D, L))
+    Ci = _lsolve3(C, jnp.broadcast_to(jnp.eye(3), C.shape))      # C_s^-1
+    G = -(Ci @ Mm)                                                # W_s = Ci_s ER_s + G_s W_{s-1}
+
+    def sweep(w, x):
+        Cis, Gs, ERs = x
+        w = _mm(Cis, ERs) + _mm(Gs, w)
+        return w, w
+
+    S = jnp.einsum("mij,mn->minj", Hll[o], jnp.eye(M)).reshape(b, b)
+    rhs = -gl[o].reshape(b)
+    W_prev = jnp.zeros((3, 1))
+    Ws = []
+    for a, e, n in st.chunks:                  # static blocks of poses
+        w2 = 2 * n
+        ER = jnp.concatenate([El[a:e, :, :w2], -gp[a:e, :, None]], 2)
+        W0 = jnp.concatenate([W_prev[:, :-1], jnp.zeros((3, w2 + 1 - W_prev.shape[1])), W_prev[:, -1:]], 1)
+
+        def block(W0=W0, a=a, e=e, ER=ER, w2=w2):
+            last, Wc = jax.lax.scan(sweep, W0, (Ci[a:e], G[a:e], ER))
+            Wf, Yf = Wc[:, :, :w2].reshape(3 * (e - a), w2), Wc[:, :, w2].reshape(3 * (e - a))
+            return last, Wc, Wf.T @ Wf, Wf.T @ Yf
+
+        W_prev, Wc, dS, dr = jax.lax.cond(
+            a <= t, block, lambda W0=W0, a=a, e=e, w2=w2: (W0, jnp.zeros((e - a, 3, w2 + 1)),
+                                                           jnp.zeros((w2, w2)), jnp.zeros(w2)))
+        S = S.at[:w2, :w2].add(-dS)
+        rhs = rhs.at[:w2].add(-dr)
+        Ws.append(jnp.concatenate([Wc[:, :, :w2], jnp.zeros((e - a, 3, b - w2)), Wc[:, :, w2:]], 2))
+    W = jnp.concatenate(Ws, 0)
     Wb, Y = W[:, :, :b], W[:, :, b]
-    Wf = Wb.reshape(3 * K, b)
-    Hbb = jnp.einsum("mij,mn->minj", Hll, jnp.eye(M)).reshape(b, b)
-    S = Hbb - Wf.T @ Wf
     cf = jax.scipy.linalg.cho_factor(S, lower=True)
-    xl = jax.scipy.linalg.cho_solve(cf, -gl.reshape(b) - Wf.T @ Y.reshape(3 * K))
+    xl = jax.scipy.linalg.cho_solve(cf, rhs)
     Z = (Y - jnp.einsum("kib,b->ki", Wb, xl))[:, :, None]
     Mnext = jnp.concatenate([Mm[1:], jnp.zeros((1, 3, 3))])
 
@@ -388,16 +431,20 @@ def _chain_landmark_step(D, L, E, Hll, gp, gl, t, unroll: int = 2):
         xs = _usolve3(Cs, Zs - _mm(_tr(Mn), xn))
         return xs, xs
 
-    _, xp = jax.lax.scan(bwd, jnp.zeros((3, 1)), (C, Mnext, Z), reverse=True, unroll=unroll)
+    _, xp = jax.lax.scan(bwd, jnp.zeros((3, 1)), (C, Mnext, Z), reverse=True)
     Sinv = jax.scipy.linalg.cho_solve(cf, jnp.eye(b))
     Sinv = 0.5 * (Sinv + Sinv.T)
     Ct = jax.lax.dynamic_index_in_dim(C, t, keepdims=False)
     Q = _usolve3(Ct, jax.lax.dynamic_index_in_dim(Wb, t, keepdims=False))     # (A^-1 E)_t
-    Ci = _lsolve3(Ct, jnp.eye(3))
+    Cit = jax.lax.dynamic_index_in_dim(Ci, t, keepdims=False)
     QS = Q @ Sinv
-    Pxx = _tr(Ci) @ Ci + QS @ Q.T
+    Pxx = _tr(Cit) @ Cit + QS @ Q.T
+    # back to the landmarks' own order
+    inv = np.argsort(o)
+    cols = (2 * inv[:, None] + np.arange(2)[None, :]).reshape(-1)
+    Sinv, QS = Sinv[cols][:, cols], QS[:, cols]
     P = jnp.block([[0.5 * (Pxx + Pxx.T), -QS], [-QS.T, Sinv]])
-    return xp[:, :, 0], xl.reshape(M, 2), P
+    return xp[:, :, 0], xl.reshape(M, 2)[inv], P
 
 
 class SamFilterEstimate(NamedTuple):
@@ -489,31 +536,38 @@ def _every_epoch_steps(layout, trial, gn_steps):
         mask, first = jnp.asarray(st.slot_mask)[t], jnp.asarray(st.slot_first)[t]
         onehot = (jnp.asarray(st.slot_lm)[t][:, None] == jnp.arange(M)[None, :]).astype(jnp.float64) * mask[:, None]
         f = first * mask
-        Jli = _inv2(Jl + (1.0 - f)[:, None, None] * jnp.eye(2)[None])
-        G = -Jli @ Jx
-        Of = onehot * f[:, None]                                          # (V, M)
-        fl = jnp.sum(Of, 0)
-        S = jnp.zeros((nb, 3)).at[lcol].set(jnp.einsum("vm,vab->mab", Of, G).reshape(2 * M, 3))
-        keep = jnp.ones(nb).at[lcol].set(jnp.repeat(1.0 - fl, 2))
-        N = jnp.einsum("vm,vab->mab", Of, Jli @ _tr(Jli))
-        N = jnp.zeros((nb, nb)).at[lcol, lcol].set(
-            jnp.einsum("mab,mn->manb", N, eye2M).reshape(2 * M, 2 * M))
-        X = keep[:, None] * P + S @ P[xcol, :]
-        P = X * keep[None, :] + X[:, xcol] @ S.T + N
-        cl = jnp.einsum("vm,va->ma", Of, -jnp.einsum("vij,vj->vi", Jli, ro))
-        mu = keep * mu + S @ mu[xcol] + jnp.zeros(nb).at[lcol].set(cl.reshape(-1))
-        # 3. Kalman update with the other observations of epoch t (y = -r = H d + n)
+
+        def augment(P, mu):
+            Jli = _inv2(Jl + (1.0 - f)[:, None, None] * jnp.eye(2)[None])
+            G = -Jli @ Jx
+            Of = onehot * f[:, None]                                          # (V, M)
+            fl = jnp.sum(Of, 0)
+            S = jnp.zeros((nb, 3)).at[lcol].set(jnp.einsum("vm,vab->mab", Of, G).reshape(2 * M, 3))
+            keep = jnp.ones(nb).at[lcol].set(jnp.repeat(1.0 - fl, 2))
+            N = jnp.einsum("vm,vab->mab", Of, Jli @ _tr(Jli))
+            N = jnp.zeros((nb, nb)).at[lcol, lcol].set(
+                jnp.einsum("mab,mn->manb", N, eye2M).reshape(2 * M, 2 * M))
+            X = keep[:, None] * P + S @ P[xcol, :]
+            P = X * keep[None, :] + X[:, xcol] @ S.T + N
+            cl = jnp.einsum("vm,va->ma", Of, -jnp.einsum("vij,vj->vi", Jli, ro))
+            return P, keep * mu + S @ mu[xcol] + jnp.zeros(nb).at[lcol].set(cl.reshape(-1))
+
+        # most epochs see no new landmark (static per epoch: a branch, also under vmap)
+        P, mu = jax.lax.cond(jnp.asarray(st.slot_first.any(1))[t], augment, lambda P, mu: (P, mu), P, mu)
+        # 3. Kalman update with the other observations of epoch t (y = -r = H d + n); H's rows
+        # touch pose t and one landmark each: H P from gathered rows of P, and the update as
+        # P - Y^T Y with Y = chol(S)^-1 H P (one triangular solve, the innovation as a column)
         u = mask * (1.0 - first)
         V2 = 2 * idx.shape[0]
-        H = jnp.zeros((V2, nb)).at[:, xcol].set((Jx * u[:, None, None]).reshape(V2, 3))
-        H = H.at[:, lcol].set(jnp.einsum("vm,vab->vamb", onehot * u[:, None], Jl).reshape(V2, 2 * M))
-        HP = H @ P
-        Sm = HP @ H.T + jnp.eye(V2)
-        innov = -(ro * u[:, None]).reshape(-1) - H @ mu
-        cs = jax.scipy.linalg.cho_factor(0.5 * (Sm + Sm.T), lower=True)
-        Kt = jax.scipy.linalg.cho_solve(cs, HP)                          # S^-1 H P
-        mu = mu + Kt.T @ innov
-        P = P - HP.T @ Kt
+        Jx, Jl, ro = Jx * u[:, None, None], Jl * u[:, None, None], ro * u[:, None]
+        rows = gauss.columns(Point2, jnp.asarray(st.slot_lm)[t])               # (V, 2) rows of P
+        HP = (jnp.einsum("vai,in->van", Jx, P[xcol, :]) + jnp.einsum("vab,vbn->van", Jl, P[rows, :])).reshape(V2, nb)
+        Sm = HP[:, xcol] @ Jx.reshape(V2, 3).T + jnp.einsum("xvb,vab->xva", HP[:, rows], Jl).reshape(V2, V2)
+        innov = -ro.reshape(-1) - (Jx @ mu[xcol] + jnp.einsum("vab,vb->va", Jl, mu[rows])).reshape(-1)
+        Lc = jnp.linalg.cholesky(0.5 * (Sm + Sm.T) + jnp.eye(V2))
+        Y = jax.scipy.linalg.solve_triangular(Lc, jnp.concatenate([HP, innov[:, None]], 1), lower=True)
+        mu = mu + Y[:, :nb].T @ Y[:, nb]
+        P = P - Y[:, :nb].T @ Y[:, :nb]
         return poses, pts, 0.5 * (P + P.T), mu, smoothed
 
     def relinearize(t, carry):
@@ -525,7 +579,7 @@ def _every_epoch_steps(layout, trial, gn_steps):
         p = mask_to_epoch(problem, layout, t)
 
         def step(v):
-            dp, dl, P = _chain_landmark_step(*_chain_landmark_blocks(p, linearize(p, v), st), t)
+            dp, dl, P = _chain_landmark_step(*_chain_landmark_blocks(p, linearize(p, v), st), t, st)
             return lay.flatten(Values(dp, dl)), P
 
         v = jax.lax.fori_loop(0, gn_steps - 1, lambda _, v: lay.retract(v, step(v)[0]), v)

@@ -1,8 +1,9 @@
 """SAM at every epoch: jaxsam (vmap over runs) against GTSAM iSAM2 on the same runs.
 
     . .venv/bin/activate
-    python benchmarks/bench_isam2.py                           # Bailey, 500 jaxsam runs, 50 iSAM2 runs
+    python benchmarks/bench_isam2.py                           # Bailey, 500 runs of each, one core each
     python benchmarks/bench_isam2.py --runs 64 --isam-runs 16 --relinearize 1 4 16 --json out.json
+    python benchmarks/bench_isam2.py --cpu-devices 2           # jaxsam on 2 host devices (2 cores)
 
 Both estimate, at every epoch ``t = 1..K-1`` of every run, pose ``t`` given the data up to
 ``t`` and its marginal covariance (the filtering marginal), from the same simulated trials
@@ -11,7 +12,9 @@ Both estimate, at every epoch ``t = 1..K-1`` of every run, pose ``t`` given the 
 - jaxsam: :func:`jaxsam.montecarlo.sam.sam_every_epoch` (incremental, exact at the
   linearisation point; relinearised every ``--relinearize`` epochs with ``--gn-steps``
   structured Gauss-Newton steps), also the marginals of every landmark at every epoch;
-  timed after compile (batches after the first, :func:`jaxsam.montecarlo.runner.monte_carlo`).
+  timed after compile (batches after the first, :func:`jaxsam.montecarlo.runner.monte_carlo`;
+  the simulation of each run is inside the timed function). ``--cpu-devices 1`` (default):
+  one host device, one thread, like iSAM2; ``2``: the batch sharded over 2 host devices.
 - iSAM2 (GTSAM's defaults: relinearize threshold 0.1, skip 10, Cholesky): one ``update``
   per epoch with that epoch's between factor and range-bearing factors, then
   ``calculateEstimatePose2`` and ``marginalCovariance`` of pose ``t`` (``--isam-landmarks``:
@@ -86,18 +89,19 @@ def isam2_run(layout, trial, cfg, landmark_marginals=False):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--runs", type=int, default=500, help="jaxsam runs (timed after the first batch)")
-    p.add_argument("--isam-runs", type=int, default=50, help="iSAM2 runs (the first of the same seeds)")
-    p.add_argument("--batch", type=int, default=25, help="jaxsam runs per compiled batch")
+    p.add_argument("--isam-runs", type=int, default=500, help="iSAM2 runs (the first of the same seeds)")
+    p.add_argument("--batch", type=int, default=50, help="jaxsam runs per compiled batch (per device)")
+    p.add_argument("--cpu-devices", type=int, default=1, help="jaxsam host devices (one thread each)")
     p.add_argument("--chunk", type=int, default=0, help="jaxsam runs vmapped at a time (0: the whole batch)")
     p.add_argument("--relinearize", type=int, nargs="+", default=[16], help="jaxsam: relinearise every k epochs")
-    p.add_argument("--gn-steps", type=int, default=2)
+    p.add_argument("--gn-steps", type=int, default=1)
     p.add_argument("--isam-landmarks", action="store_true", help="iSAM2 also reads every landmark marginal")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", default=None)
     args = p.parse_args(argv)
 
     from jaxsam.montecarlo.runner import configure_cpu
-    print(configure_cpu(1), flush=True)
+    print(configure_cpu(args.cpu_devices), flush=True)
     import jax
     import numpy as np
 
@@ -105,7 +109,7 @@ def main(argv=None) -> int:
     from jaxsam.montecarlo.chi2 import anees_bounds
     from jaxsam.montecarlo.metrics import consistency_summary, fraction_inside, pose_nees
     from jaxsam.montecarlo.runner import monte_carlo, run_keys
-    from jaxsam.montecarlo.sam import default_linear_solver, make_sam_every_epoch_fn
+    from jaxsam.montecarlo.sam import make_sam_every_epoch_fn
     from jaxsam.montecarlo.scenarios import make_scenario
 
     sc = make_scenario("bailey")
@@ -116,15 +120,15 @@ def main(argv=None) -> int:
     key = jax.random.PRNGKey(args.seed)
     print(f"bailey: {K} epochs, {L.num_landmarks} landmarks, {L.obs_pose.size} observations", flush=True)
     rows = []
-    ls = default_linear_solver(L, "chain")
     for R in args.relinearize:
-        fn = make_sam_every_epoch_fn(sc, ls, relinearize_every=R, gn_steps=args.gn_steps)
+        fn = make_sam_every_epoch_fn(sc, relinearize_every=R, gn_steps=args.gn_steps)
         l0 = _load()
         res = monte_carlo(fn, key, args.runs, batch_per_device=min(args.batch, args.runs),
                           chunk=args.chunk or None, progress=False)
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
         rate = res.runs_timed / res.seconds if res.runs_timed else float("nan")
-        rows.append(dict(estimator=f"jaxsam R={R} G={args.gn_steps}", runs=args.runs, runs_timed=res.runs_timed,
+        rows.append(dict(estimator=f"jaxsam R={R} G={args.gn_steps}", devices=jax.device_count(), runs=args.runs,
+                         runs_timed=res.runs_timed,
                          seconds_after_compile=round(res.seconds, 2), first_batch_s=round(res.compile_seconds, 2),
                          runs_per_s=round(rate, 3), seconds_for_500_runs=round(500 / rate, 1) if rate == rate else None,
                          fraction_inside=round(s["fraction_of_steps_inside_bounds"], 4),

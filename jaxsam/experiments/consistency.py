@@ -150,11 +150,11 @@ def run(args) -> int:
     every = 1 if every_mode else (args.sam_every if args.sam_every > 0 else max(1, (K - 1) // max(args.sam_steps, 1)))
     epochs = np.arange(1, K) if every_mode else epoch_grid(K, every)
     if n_sam > 0:
-        ls = default_linear_solver(L, "chain" if every_mode else args.linear_solver)
+        ls = None if every_mode else default_linear_solver(L, args.linear_solver)
         if every_mode:
             log(f"sam: {n_sam} runs x every epoch ({K - 1}), relinearised every {args.sam_relinearize} "
                 f"epoch(s) with {args.sam_gn_steps} Gauss-Newton step(s)")
-            fn = make_sam_every_epoch_fn(sc, ls, relinearize_every=args.sam_relinearize, gn_steps=args.sam_gn_steps)
+            fn = make_sam_every_epoch_fn(sc, relinearize_every=args.sam_relinearize, gn_steps=args.sam_gn_steps)
             res = monte_carlo(fn, key, n_sam, batch_per_device=min(args.sam_batch, n_sam),
                               chunk=args.chunk if args.chunk > 0 else None, progress=not args.no_progress, desc="sam")
         else:
@@ -173,7 +173,7 @@ def run(args) -> int:
             steps_evaluated=int(len(epochs)), sam_every=int(every), mode=args.sam_mode,
             relinearize_every=int(args.sam_relinearize) if every_mode else None,
             gn_steps=int(args.sam_gn_steps) if every_mode else None,
-            linear_solver=type(ls).__name__,
+            linear_solver="chain + landmark Schur (built in)" if every_mode else type(ls).__name__,
             converged_fraction=float(np.mean(res["status"] == 0)), mean_iterations=float(np.mean(res["iterations"])))
         log(f"sam: ANEES pose final {s['anees_pose_final']:.2f} (bounds {s['bounds_pose'][0]:.2f}-"
             f"{s['bounds_pose'][1]:.2f}, {n_sam} runs), inside {100 * s['fraction_of_steps_inside_bounds']:.0f}% "

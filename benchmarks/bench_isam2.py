@@ -23,8 +23,11 @@ Both estimate, at every epoch ``t = 1..K-1`` of every run, pose ``t`` given the 
   measurements in the Cartesian form of paper eq. 9-11. Single thread, the simulation not
   timed.
 
-Both are timed in the same process, one after the other; the load average is printed
-with each figure (the machine is shared: compare the two in one run, not across runs).
+Both are timed in the same process, one after the other, in wall seconds and in this
+process's CPU seconds (``runs_per_cpu_s``: the figure that survives a shared, overloaded
+machine; jaxsam's CPU seconds are summed over its devices); the load average is printed
+with each figure (compare the two in one run, not across runs). jaxsam's timed call reuses
+the compile of a first call of one batch, so every batch of it is timed.
 """
 
 from __future__ import annotations
@@ -122,15 +125,19 @@ def main(argv=None) -> int:
     rows = []
     for R in args.relinearize:
         fn = make_sam_every_epoch_fn(sc, relinearize_every=R, gn_steps=args.gn_steps)
+        bpd = min(args.batch, args.runs)
+        t0 = time.perf_counter()   # compile (and one batch): the same compiled batch serves the timed call
+        monte_carlo(fn, key, bpd * jax.device_count(), batch_per_device=bpd, chunk=args.chunk or None, progress=False)
+        compile_s = time.perf_counter() - t0
         l0 = _load()
-        res = monte_carlo(fn, key, args.runs, batch_per_device=min(args.batch, args.runs),
-                          chunk=args.chunk or None, progress=False)
+        t0, c0 = time.perf_counter(), time.process_time()
+        res = monte_carlo(fn, key, args.runs, batch_per_device=bpd, chunk=args.chunk or None, progress=False)
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
         s = consistency_summary(res["nees_pose"], res["nees_landmarks"])
-        rate = res.runs_timed / res.seconds if res.runs_timed else float("nan")
         rows.append(dict(estimator=f"jaxsam R={R} G={args.gn_steps}", devices=jax.device_count(), runs=args.runs,
-                         runs_timed=res.runs_timed,
-                         seconds_after_compile=round(res.seconds, 2), first_batch_s=round(res.compile_seconds, 2),
-                         runs_per_s=round(rate, 3), seconds_for_500_runs=round(500 / rate, 1) if rate == rate else None,
+                         seconds_after_compile=round(wall, 2), cpu_seconds=round(cpu, 2),
+                         compile_and_first_batch_s=round(compile_s, 2), runs_per_s=round(args.runs / wall, 3),
+                         runs_per_cpu_s=round(args.runs / cpu, 3),
                          fraction_inside=round(s["fraction_of_steps_inside_bounds"], 4),
                          anees_final=round(s["anees_pose_final"], 3), ate=float(np.mean(res["ate"])),
                          load_before=l0, load_after=_load()))
@@ -140,10 +147,12 @@ def main(argv=None) -> int:
     sim = jax.jit(sc.simulate)
     keys = run_keys(key, np.arange(args.isam_runs))
     l0 = _load()
-    nees, secs = [], 0.0
+    nees, secs, cpu = [], 0.0, 0.0
     for i in range(args.isam_runs):
         tr = jax.block_until_ready(sim(keys[i]))
+        c0 = time.process_time()
         x, c, dt = isam2_run(L, tr, cfg, args.isam_landmarks)
+        cpu += time.process_time() - c0
         secs += dt
         nees.append(np.asarray(pose_nees(tr.truth[1:], x, c)))
     nees = np.stack(nees)
@@ -151,7 +160,8 @@ def main(argv=None) -> int:
     lo, hi = anees_bounds(n, 3)
     jlo, jhi = anees_bounds(n, 3)
     rows.append(dict(estimator="gtsam iSAM2" + (" +landmark marginals" if args.isam_landmarks else ""), runs=n,
-                     seconds=round(secs, 2), runs_per_s=round(n / secs, 3), seconds_for_500_runs=round(500 * secs / n, 1),
+                     seconds=round(secs, 2), cpu_seconds=round(cpu, 2), runs_per_s=round(n / secs, 3),
+                     runs_per_cpu_s=round(n / cpu, 3),
                      fraction_inside=round(fraction_inside(np.mean(nees, 0), lo, hi), 4),
                      anees_final=round(float(np.mean(nees[:, -1])), 3), load_before=l0, load_after=_load()))
     print(json.dumps(rows[-1]), flush=True)

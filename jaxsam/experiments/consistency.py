@@ -52,13 +52,13 @@ def add_arguments(parser):
                         help="every: SAM at every epoch, incremental (default); grid: from-scratch solves on a grid")
     parser.add_argument("--sam-relinearize", type=int, default=16,
                         help="mode every: relinearise (GN on the whole problem) every k-th epoch (1: every epoch)")
-    parser.add_argument("--sam-gn-steps", type=int, default=2, help="mode every: Gauss-Newton steps per relinearisation")
+    parser.add_argument("--sam-gn-steps", type=int, default=1, help="mode every: Gauss-Newton steps per relinearisation")
     parser.add_argument("--sam-steps", type=int, default=40,
                         help="about this many SAM epochs, every k-th on a grid (default 40)")
     parser.add_argument("--sam-every", type=int, default=0, help="SAM at every k-th epoch (overrides --sam-steps)")
     parser.add_argument("--batch", type=int, default=100, help="filter runs per device per compiled batch")
     parser.add_argument("--chunk", type=int, default=8, help="filter runs vmapped at a time (lax.map over chunks)")
-    parser.add_argument("--sam-batch", type=int, default=10, help="SAM runs per device per compiled batch")
+    parser.add_argument("--sam-batch", type=int, default=25, help="SAM runs per device per compiled batch")
     parser.add_argument("--cpu-devices", type=int, default=1, help="host devices on CPU (default 1)")
     parser.add_argument("--xla-threads", action="store_true", help="keep XLA's intra-op thread pool on CPU")
     parser.add_argument("--epochs", type=int, default=0, help="truncate the scenario to this many epochs (0: all)")

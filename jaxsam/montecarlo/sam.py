@@ -324,7 +324,7 @@ def _epoch_structure(layout) -> _EpochStructure:
 def _chain_landmark_blocks(problem, lin, st: _EpochStructure):
     """The normal equations ``H = A^T A``, ``g = A^T r`` of a problem of :func:`sam_problem`'s
     structure, in blocks: ``D (K, 3, 3)`` pose diagonal, ``L (K, 3, 3)`` ``H[s, s-1]``, ``E (K,
-    3, M, 2)`` pose-landmark, ``Hll (M, 2, 2)`` landmark diagonal (landmarks couple only
+    3, M, 2)`` pose-landmark (landmarks in first-sighting order ``st.order``), ``Hll (M, 2, 2)`` landmark diagonal (landmarks couple only
     through poses), ``gp (K, 3)``, ``gl (M, 2)``. Fixed variables: Jacobian columns zeroed,
     diagonal 1 (as every linear solver of :mod:`jaxsam.horizontal.linear`)."""
     (rm, ro, rp, rl), (Jm, Jo, Jp, Jl_) = lin.residuals, lin.jacobians
@@ -350,9 +350,9 @@ def _chain_landmark_blocks(problem, lin, st: _EpochStructure):
     # E[k, :, j, :] = sum of Jx^T Jl over the slots of epoch k on landmark j: a scatter-add on
     # static indices (under vmap the runs are its window: one pass, no per-run indices)
     kk = np.repeat(np.arange(K), st.slot_lm.shape[1])
-    E = jnp.zeros((K, M, 3, 2)).at[kk, st.slot_lm.reshape(-1)].add(
+    rank = np.argsort(st.order)                 # E's landmark axis in first-sighting order
+    E = jnp.zeros((K, 3, M, 2)).at[kk, :, rank[st.slot_lm.reshape(-1)], :].add(
         jnp.einsum("kvdi,kvdj->kvij", Jx, Jl).reshape(-1, 3, 2))
-    E = jnp.transpose(E, (0, 2, 1, 3))
     lmm = jnp.asarray(st.lm_mask) * free_l[:, None]
     Jll = Jo[1][st.lm_obs] * lmm[..., None, None]                               # (M, C, 2, 2)
     Hll = jnp.einsum("mcdi,mcdj->mij", Jll, Jll)
@@ -382,7 +382,7 @@ def _chain_landmark_step(D, L, E, Hll, gp, gl, t, st: _EpochStructure):
     K, M = D.shape[0], Hll.shape[0]
     b = 2 * M
     o = st.order
-    El = E[:, :, o].reshape(K, 3, b)
+    El = E.reshape(K, 3, b)                   # already in first-sighting order
 
     def chain(Cp, x):
         Ds, Ls = x

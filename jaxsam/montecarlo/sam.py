@@ -627,7 +627,10 @@ def sam_every_epoch_trial(layout, trial, linear_solver=None, *, relinearize_ever
 
 def make_sam_every_epoch_fn(scenario, linear_solver=None, *, relinearize_every: int = 1, gn_steps: int = 2):
     """``key -> metrics`` of :func:`sam_every_epoch_trial` on ``scenario`` (a
-    :class:`jaxsam.montecarlo.scenarios.SlamScenario`)."""
+    :class:`jaxsam.montecarlo.scenarios.SlamScenario`). ``linear_solver`` must be ``None``
+    (see :func:`sam_every_epoch`)."""
+    if linear_solver is not None:
+        raise ValueError("make_sam_every_epoch_fn: linear_solver must be None (the elimination is built in)")
     layout = scenario.layout
     return lambda key: sam_every_epoch_trial(layout, scenario.simulate(key), None,
                                              relinearize_every=relinearize_every, gn_steps=gn_steps)

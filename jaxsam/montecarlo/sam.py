@@ -275,6 +275,47 @@ def _inv2(A):
     return jnp.stack([jnp.stack([d, -b], -1), jnp.stack([-c, a], -1)], -2) / det[..., None, None]
 
 
+# Small dense Cholesky factorisations and triangular solves in plain JAX, not LAPACK: under
+# ``vmap`` across runs the LAPACK custom calls become jaxlib's batched kernels, which hand the
+# batch to the CPU client's intra-op thread pool (``ParallelBatchMap``); with the
+# single-thread flags of :func:`jaxsam.montecarlo.runner.configure_cpu` two Monte Carlo runs
+# here hung for minutes in it (every thread waiting, 2026-12-17, jaxlib 0.10.2). The sizes
+# (the epoch's observations, 2 M landmark scalars) are small, so n column steps are cheap.
+
+def _cholesky(A):
+    """Lower Cholesky factor of a symmetric positive-definite ``(n, n)`` matrix."""
+    n = A.shape[-1]
+    ar = jnp.arange(n)
+
+    def step(j, LA):
+        L, A = LA
+        col = jnp.where(ar >= j, A[:, j] / jnp.sqrt(A[j, j]), 0.0)
+        return L.at[:, j].set(col), A - col[:, None] * col[None, :]
+
+    return jax.lax.fori_loop(0, n, step, (jnp.zeros_like(A), A), unroll=2)[0]
+
+
+def _solve_lower(L, B):
+    """``L^-1 B`` for lower-triangular ``L`` ``(n, n)``, ``B`` ``(n, m)``."""
+    n = L.shape[-1]
+
+    def step(i, X):
+        return X.at[i].set((B[i] - L[i] @ X) / L[i, i])
+
+    return jax.lax.fori_loop(0, n, step, jnp.zeros_like(B), unroll=2)
+
+
+def _solve_upper_t(L, B):
+    """``L^-T B`` for lower-triangular ``L``."""
+    n = L.shape[-1]
+
+    def step(k, X):
+        i = n - 1 - k
+        return X.at[i].set((B[i] - L[:, i] @ X) / L[i, i])
+
+    return jax.lax.fori_loop(0, n, step, jnp.zeros_like(B), unroll=2)
+
+
 class _EpochStructure(NamedTuple):
     """Static gathers of the masked problem (NumPy, from the scenario's layout): the
     observations of each epoch (slots) and of each landmark, and where the first sighting
@@ -421,8 +462,9 @@ def _chain_landmark_step(D, L, E, Hll, gp, gl, t, st: _EpochStructure):
         Ws.append(jnp.concatenate([Wc[:, :, :w2], jnp.zeros((e - a, 3, b - w2)), Wc[:, :, w2:]], 2))
     W = jnp.concatenate(Ws, 0)
     Wb, Y = W[:, :, :b], W[:, :, b]
-    cf = jax.scipy.linalg.cho_factor(S, lower=True)
-    xl = jax.scipy.linalg.cho_solve(cf, rhs)
+    Ls = _cholesky(S)
+    Li = _solve_lower(Ls, jnp.concatenate([jnp.eye(b), rhs[:, None]], 1))
+    xl = _solve_upper_t(Ls, Li[:, b:])[:, 0]
     Z = (Y - jnp.einsum("kib,b->ki", Wb, xl))[:, :, None]
     Mnext = jnp.concatenate([Mm[1:], jnp.zeros((1, 3, 3))])
 
@@ -432,8 +474,7 @@ def _chain_landmark_step(D, L, E, Hll, gp, gl, t, st: _EpochStructure):
         return xs, xs
 
     _, xp = jax.lax.scan(bwd, jnp.zeros((3, 1)), (C, Mnext, Z), reverse=True)
-    Sinv = jax.scipy.linalg.cho_solve(cf, jnp.eye(b))
-    Sinv = 0.5 * (Sinv + Sinv.T)
+    Sinv = Li[:, :b].T @ Li[:, :b]                   # S^-1 = L^-T L^-1
     Ct = jax.lax.dynamic_index_in_dim(C, t, keepdims=False)
     Q = _usolve3(Ct, jax.lax.dynamic_index_in_dim(Wb, t, keepdims=False))     # (A^-1 E)_t
     Cit = jax.lax.dynamic_index_in_dim(Ci, t, keepdims=False)
@@ -564,8 +605,8 @@ def _every_epoch_steps(layout, trial, gn_steps):
         HP = (jnp.einsum("vai,in->van", Jx, P[xcol, :]) + jnp.einsum("vab,vbn->van", Jl, P[rows, :])).reshape(V2, nb)
         Sm = HP[:, xcol] @ Jx.reshape(V2, 3).T + jnp.einsum("xvb,vab->xva", HP[:, rows], Jl).reshape(V2, V2)
         innov = -ro.reshape(-1) - (Jx @ mu[xcol] + jnp.einsum("vab,vb->va", Jl, mu[rows])).reshape(-1)
-        Lc = jnp.linalg.cholesky(0.5 * (Sm + Sm.T) + jnp.eye(V2))
-        Y = jax.scipy.linalg.solve_triangular(Lc, jnp.concatenate([HP, innov[:, None]], 1), lower=True)
+        Lc = _cholesky(0.5 * (Sm + Sm.T) + jnp.eye(V2))
+        Y = _solve_lower(Lc, jnp.concatenate([HP, innov[:, None]], 1))
         mu = mu + Y[:, :nb].T @ Y[:, nb]
         P = P - Y[:, :nb].T @ Y[:, :nb]
         return poses, pts, 0.5 * (P + P.T), mu, smoothed

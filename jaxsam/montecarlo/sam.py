@@ -45,6 +45,22 @@ def _between_cov(z, Sig):
     return 0.5 * (C + C.T)
 
 
+def _sqrt_info_small(cov):
+    """Upper-triangular ``W`` with ``W^T W = cov^-1`` for ``(k, 2, 2)`` or ``(k, 3, 3)``
+    covariances, elementwise (as :func:`jaxsam.horizontal.noise.sqrt_information_from_covariance`,
+    without its batched LAPACK calls: see :func:`_cholesky`)."""
+    d = cov.shape[-1]
+    info = _inv3(cov) if d == 3 else _inv2(cov)
+    info = 0.5 * (info + _tr(info))
+    if d == 3:
+        return _tr(_chol3(info))
+    l00 = jnp.sqrt(info[..., 0, 0])
+    l10 = info[..., 1, 0] / l00
+    l11 = jnp.sqrt(info[..., 1, 1] - l10 * l10)
+    z = jnp.zeros_like(l00)
+    return jnp.stack([jnp.stack([l00, l10], -1), jnp.stack([z, l11], -1)], -2)
+
+
 def epoch_grid(num_epochs: int, every: int) -> np.ndarray:
     """Every ``every``-th epoch ``every, 2 every, ...`` and always the last one ``K-1``."""
     if every < 1 or num_epochs < 2:
@@ -77,8 +93,8 @@ def sam_problem(layout, trial, init: Values | None = None) -> tuple[Problem, Val
     init = dead_reckoning_init(layout, trial) if init is None else init
     cov = jax.vmap(_between_cov)(trial.increments, trial.increment_cov)
     groups = [
-        F.between_factors(np.arange(K - 1), np.arange(1, K), trial.increments, covariance=cov),
-        F.point_factors(layout.obs_pose, layout.obs_landmark, trial.obs_z, covariance=trial.obs_cov),
+        F.between_factors(np.arange(K - 1), np.arange(1, K), trial.increments, sqrt_info=_sqrt_info_small(cov)),
+        F.point_factors(layout.obs_pose, layout.obs_landmark, trial.obs_z, sqrt_info=_sqrt_info_small(trial.obs_cov)),
         F.prior_factors(np.arange(K), init.poses),
         F.point_prior_factors(np.arange(M), init.points),
     ]

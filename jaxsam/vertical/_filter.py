@@ -58,11 +58,10 @@ from ._model import DEG, NoiseParams, StepInput, Vehicle
 
 
 @functools.lru_cache(maxsize=None)
-def chi2_gate(p: float, dof: int) -> float:
-    """Chi-square quantile (Python float) through :func:`jaxsam.montecarlo.chi2.chi2_quantile`
-    (evaluated eagerly, also while a caller is being traced)."""
+def _gates(p: float) -> tuple[float, float]:
     with jax.ensure_compile_time_eval():
-        return float(chi2_quantile(p, dof))
+        q = chi2_quantile(p, jnp.array([1.0, 2.0]))
+        return float(q[0]), float(q[1])
 
 
 class FilterInputs(NamedTuple):
@@ -240,8 +239,10 @@ class FilterConfig(eqx.Module):
 
     @property
     def gates(self) -> tuple[float, float]:
-        """Chi-square thresholds for 1 and 2 degrees of freedom."""
-        return chi2_gate(self.gate_prob, 1), chi2_gate(self.gate_prob, 2)
+        """Chi-square thresholds for 1 and 2 degrees of freedom
+        (:func:`jaxsam.montecarlo.chi2.chi2_quantile`, evaluated eagerly as Python floats,
+        also while a caller is being traced)."""
+        return _gates(self.gate_prob)
 
 
 def config_for(inputs: FilterInputs, vehicle: Vehicle, prior: Prior | None = None,
@@ -483,8 +484,18 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     a_inc = jnp.where(both, f2["beta_h"] * f2["b_ref"] - f1["beta_h"] * f1["b_ref"],
                       dx * bs_f * bref_f)
     b_inc = jnp.where(both, f2["beta_h"] - f1["beta_h"], dx * bs_f)
-    dz_var = dx * dx * vs_f + jnp.where(both, crossed * params.height ** 2
-                                        * cfg.grid_resolution, 0.0)
+    # Crossing into the next cell, the secant is the difference of two cells written at
+    # different times (often by different lasers): their errors differ by both cells' own
+    # height errors and by the dead-reckoning drift between the two writes. That difference
+    # moves z_f, and with it every relative height h_i, so it is process noise here (taken
+    # as independent: conservative, the two writes' errors are mostly positively
+    # correlated). Leaving it out (as before issue 15's second pass) let a 2 cm step
+    # between a laser-1 and a laser-0 cell move h_0, h_1 by 2 cm in one step while their
+    # sigma shrank, and the pitch by 0.45 deg (curb, 3 of 20 runs lost; the NEES of theta_s,
+    # h_i, s_i grew linearly with time on level ground).
+    cell_var = f1["var_h"] + f2["var_h"] + jnp.abs(f2["acc0"] - f1["acc0"])
+    dz_var = dx * dx * vs_f + jnp.where(both, crossed * (params.height ** 2 * cfg.grid_resolution
+                                                         + cell_var), 0.0)
     scale = dx / (b * cos_a * dt)
     u = StepInput(dt=dt, dx=dx, dz_front=dz_meas - a_inc, alpha_rate=scale * (sc_r - sc_f),
                   dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f))

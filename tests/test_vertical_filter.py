@@ -334,3 +334,39 @@ def test_rough_terrain_regression():
     fl = jax.tree.map(np.asarray, out.flags)
     assert fl.jump[:, 1].sum() > 5                    # the shallow laser does jump here
     assert not fl.used[fl.jump[:, 1] | fl.grazing[:, 1], 1].any()
+
+
+def test_rough_terrain_regression_six_drives():
+    """Six seeded 20 s drives, each on its own rough terrain (sigma 3 cm, length 0.3 m).
+
+    Before the second issue-15 pass (5f59ec2) five of the six lost track (pitch error
+    beyond 3 sigma for 3.5-12 s; RMS 1.22 deg over all, max 2.9 deg): crossing from one grid
+    cell to the next moved the front-wheel height, and every relative ground height with
+    it, by the difference of two independently written cells with no variance added. Now
+    one is lost (drive 4: its IMU bias is -0.88 deg, 1.8 sigma, on a start that is not
+    level, so the rest phase cannot estimate it; the filter's pitch sigma falls to
+    0.42 deg, below the bias sigma of 0.49 deg, which no sensor justifies: the map re-read
+    as independent information, left for later)."""
+    vehicle = V.Vehicle()
+    drive = SV.DriveConfig(duration=20.0)
+    sig, ell = 0.03, 0.3
+
+    def one(k):
+        kt, kd = jax.random.split(k)
+        ter = T.rough(kt, extent=(-2.0, 14.0, -1.0, 1.0), sigma=sig, correlation_length=ell)
+        truth, inputs = SV.simulate_drive(kd, ter, vehicle, drive)
+        return truth, inputs, SV.ground_height_along(ter, 0.0, 0.0)
+
+    truth, inputs, z0 = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(15), 6))
+    prior = V.default_prior(vehicle, **V.roughness_prior_sigmas(vehicle, sig, ell))
+    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
+                       **V.roughness_config(sig, ell))
+    params = V.roughness_noise(sig, ell)
+    out = jax.jit(jax.vmap(lambda i, z: V.vertical_filter(
+        params, i, vehicle, prior._replace(z_front=z), cfg)))(inputs, z0)
+    err = np.asarray(out.mean[..., 0] - truth.theta_r)
+    sd = np.sqrt(np.asarray(out.var[..., 0]))
+    lost = np.asarray(V.lost_track(err, sd, drive.dt).lost)
+    np.testing.assert_array_equal(np.flatnonzero(lost), [4])     # was [0, 1, 2, 4, 5]
+    assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.8          # 0.72 (was 1.22)
+    assert np.rad2deg(np.max(np.abs(err))) < 1.8                 # 1.63 (was 2.90)

@@ -23,7 +23,11 @@ Choices made where the paper (and MODEL.md) is vague, in one place:
 1. **Heights are relative to the front-wheel contact** ``z_f``. The absolute vehicle height
    is unobservable (no sensor measures it); it is dead-reckoned outside the state from
    the grid heights under the front wheel (the wheel stands on the ground the lasers
-   mapped; per step, the secant of the grid heights it rolls over). Grid heights are stored
+   mapped; per step, the secant of the grid heights it rolls over). Where the wheel crosses
+   from one cell to the next, that secant is the difference of two cells written at
+   different times, often by different lasers: both cells' height variances and the
+   dead-reckoning variance accrued between the two writes are process noise of that step,
+   on ``z_f`` and on every ``h_i`` (which are relative to it). Grid heights are stored
    absolute and, when read back, are assumed to share the current ``z_f`` error (common
    mode), so they only inform relative states; the ``z_f`` error accumulated since the
    write is added to their variance. This keeps the filter consistent with an unobservable,

@@ -332,7 +332,9 @@ def test_rough_terrain_regression():
     assert np.rad2deg(np.max(np.abs(err))) < 2.0
     assert not bool(V.lost_track(err, sd, drive.dt).lost)
     fl = jax.tree.map(np.asarray, out.flags)
-    assert fl.jump[:, 1].sum() > 5                    # the shallow laser does jump here
+    # the shallow laser does jump here (4 times: fewer since the element heights no longer
+    # step where the front wheel crosses a grid cell)
+    assert fl.jump[:, 1].sum() >= 3
     assert not fl.used[fl.jump[:, 1] | fl.grazing[:, 1], 1].any()
 
 

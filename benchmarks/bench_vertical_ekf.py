@@ -37,13 +37,16 @@ def main():
     t0 = time.perf_counter()
     jax.block_until_ready(f(inputs))
     print(f"EKF compile + first run: {time.perf_counter() - t0:.1f} s")
-    times = []
+    times, cpu = [], []
     for _ in range(a.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         jax.block_until_ready(f(inputs))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
     print(f"EKF {a.runs} runs x {drive.n_steps} steps: " + ", ".join(f"{t:.2f}" for t in times)
-          + f" s (min {min(times):.2f} s); CPUs visible: {os.cpu_count()}")
+          + f" s wall (min {min(times):.2f} s); process CPU " + ", ".join(f"{c:.2f}" for c in cpu)
+          + f" s (on a shared machine the CPU time is the work done); CPUs visible: "
+          f"{os.cpu_count()}; load {os.getloadavg()[0]:.1f}")
 
 
 if __name__ == "__main__":

@@ -18,13 +18,8 @@ variables. :class:`SparseCholesky` factors ``P H P^T = L L^T`` in pure JAX:
   ``(C, R)`` (sizes rounded up to a short geometric list, padding is an identity block).
   Per bucket, right-looking: gather the panels from a flat buffer, batched
   ``cholesky(A11)``, ``L21 = A21 L11^-T``, and scatter-add ``-L21 L21^T`` into the
-  ancestors' panels (static index maps). The backward triangular solve runs the same
-  schedule in reverse.
-- **Bordered right-hand side**: the LM step factors ``[[P H P^T, g], [g^T, .]]``: ``g`` is
-  one more scalar row, last in the order, of every panel, so its row of ``L`` is
-  ``(L^-1 g)^T`` and the forward substitution comes out of the factorisation (no forward
-  sweep; one backward sweep per step). Other solves (``solve_rhs``, covariances) factor with
-  that row zero and run both sweeps.
+  ancestors' panels (static index maps). The forward and backward triangular solves run
+  the same schedule.
 
 Cost per factorisation: ``sum_s (c^3/3 + r c^2 + r^2 c)`` flops over the supernodes (see
 :meth:`SparseCholesky.flops`), in ``~2 * height`` batched steps; memory ``sum_s (c + r) c``.
@@ -361,8 +356,7 @@ class _Bucket(eqx.Module):
     gidx: jax.Array   # (nb, C + R, C) buffer index of each panel entry (pads: zero slot)
     uidx: jax.Array   # (nb, R, R) buffer index receiving -L21 L21^T (upper / pads: trash)
     colv: jax.Array   # (nb, C) scalar columns (pads: n, a zero slot)
-    rowv: jax.Array   # (nb, R) scalar rows (pads and the rhs row: n, a zero slot)
-    rhsrow: jax.Array  # (nb,) the right-hand side's row in each panel's L21
+    rowv: jax.Array   # (nb, R) scalar rows (pads: n)
     pad: jax.Array    # (nb, C) 1.0 on padded columns
 
 
@@ -391,15 +385,11 @@ class SparseCholesky(AbstractLinearSolver):
     maps: tuple            # per group (k, D, D) int32: buffer index of each J^T J entry
     gcols: tuple           # per group (k, D) int32: flat variable columns
     diag_index: jax.Array  # (n,) buffer index of each variable's diagonal
-    rhs_index: jax.Array   # (n,) buffer index of each variable's entry in the right-hand-side row
     buckets: tuple         # _Bucket, in schedule order (by level)
 
     def __init__(self, problem, *, leaf_size: int = 8, merge_slack: float = 2e5):
         st, gcols = sparse_structure(problem, leaf_size)
         n = problem.num_variables
-        # the right-hand side as one more scalar, ``n``, last in the elimination order and a row
-        # of every supernode: factoring [[H, g], [g^T, .]] forward-substitutes g (bordered system)
-        st = st._replace(rows=[np.concatenate([r, [n]]) for r in st.rows])
         S = len(st.cols)
         c = np.array([x.size for x in st.cols], np.int64)
         r = np.array([x.size for x in st.rows], np.int64)
@@ -407,17 +397,15 @@ class SparseCholesky(AbstractLinearSolver):
         ZERO, TRASH = int(off[-1]), int(off[-1]) + 1
         if TRASH + 1 >= np.iinfo(np.int32).max:
             raise ValueError("SparseCholesky: factor too large for int32 storage")
-        N = n + 1                          # scalars with the right-hand side
         sn = np.empty(n, np.int64)
         loc = np.empty(n, np.int64)
-        spos = np.empty(N, np.int64)
+        spos = np.empty(n, np.int64)
         spos[st.perm] = np.arange(n)
-        spos[n] = n
         for s, cs in enumerate(st.cols):
             sn[cs] = s
             loc[cs] = np.arange(cs.size)
         # (supernode, scalar) -> local panel row
-        keys = np.concatenate([s * N + np.concatenate([cs, rs]) for s, (cs, rs) in
+        keys = np.concatenate([s * n + np.concatenate([cs, rs]) for s, (cs, rs) in
                                enumerate(zip(st.cols, st.rows))]) if S else np.zeros(0, np.int64)
         lrow = np.concatenate([np.arange(cs.size + rs.size) for cs, rs in zip(st.cols, st.rows)]) \
             if S else np.zeros(0, np.int64)
@@ -425,7 +413,7 @@ class SparseCholesky(AbstractLinearSolver):
         keys, lrow = keys[ko], lrow[ko]
 
         def lookup(t, a):
-            k = t * N + a
+            k = t * n + a
             i = np.searchsorted(keys, k)
             i = np.minimum(i, keys.size - 1)
             if not np.all(keys[i] == k):
@@ -436,9 +424,6 @@ class SparseCholesky(AbstractLinearSolver):
             """Buffer index of lower-triangle entry (a, b) (``spos[a] >= spos[b]``), else TRASH."""
             lower = spos[a] >= spos[b]
             aa, bb = np.where(lower, a, b), np.where(lower, b, a)  # lookups only on valid pairs
-            lower &= bb < n                                        # the rhs is no column
-            bb = np.minimum(bb, n - 1)
-            aa = np.where(lower, aa, bb)                           # (a valid dummy)
             t = sn[bb]
             idx = off[t] + lookup(t, aa) * c[t] + loc[bb]
             return np.where(lower, idx, TRASH)
@@ -450,7 +435,6 @@ class SparseCholesky(AbstractLinearSolver):
             gc.append(jax.device_put(cols.astype(np.int32)))
             sizes.append((g.kind, cols.shape[0]))
         diag = off[sn] + loc * c[sn] + loc
-        rhs = off[sn] + (c[sn] + r[sn] - 1) * c[sn] + loc     # (rhs row, column j) of every scalar j
         # buckets: by level, then padded shape
         buckets = []
         for lev in np.unique(st.level):
@@ -461,8 +445,7 @@ class SparseCholesky(AbstractLinearSolver):
                 gidx = np.full((nb, C + R, C), ZERO, np.int64)
                 uidx = np.full((nb, R, R), TRASH, np.int64)
                 colv = np.full((nb, C), n, np.int64)
-                rowv = np.full((nb, R), n, np.int64)      # pads and the rhs row: slot n (zero)
-                rhsrow = np.zeros(nb, np.int64)
+                rowv = np.full((nb, R), n, np.int64)
                 pad = np.ones((nb, C))
                 for q, s in enumerate(ss):
                     cs, rs = c[s], r[s]
@@ -471,12 +454,11 @@ class SparseCholesky(AbstractLinearSolver):
                     gidx[q, C:C + rs, :cs] = blk[cs:]
                     colv[q, :cs] = st.cols[s]
                     rowv[q, :rs] = st.rows[s]
-                    rhsrow[q] = rs - 1
                     pad[q, :cs] = 0.0
                     if rs:
                         rr = st.rows[s]
                         uidx[q, :rs, :rs] = target(rr[:, None] + 0 * rr[None, :], rr[None, :] + 0 * rr[:, None])
-                buckets.append(_Bucket(*(jax.device_put(x.astype(np.int32)) for x in (gidx, uidx, colv, rowv, rhsrow)),
+                buckets.append(_Bucket(*(jax.device_put(x.astype(np.int32)) for x in (gidx, uidx, colv, rowv)),
                                        jax.device_put(pad)))
         self.num_variables = n
         self.group_sizes = tuple(sizes)
@@ -487,7 +469,6 @@ class SparseCholesky(AbstractLinearSolver):
         self.buf_size = TRASH + 1
         self.maps, self.gcols = tuple(maps), tuple(gc)
         self.diag_index = jax.device_put(diag.astype(np.int32))
-        self.rhs_index = jax.device_put(rhs.astype(np.int32))
         self.buckets = tuple(buckets)
 
     # -- checks and assembly -------------------------------------------------------------
@@ -516,9 +497,11 @@ class SparseCholesky(AbstractLinearSolver):
             eye = jnp.eye(C, dtype=buf.dtype)[None]
             A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - eye) + b.pad[:, :, None] * eye
             L11 = jnp.linalg.cholesky(A11)
-            L21 = jax.lax.linalg.triangular_solve(L11, P[:, C:, :], left_side=False, lower=True,
-                                                  transpose_a=True)
-            buf = buf.at[b.uidx].add(-jnp.einsum("qik,qjk->qij", L21, L21))
+            L21 = None
+            if b.uidx.shape[-1]:
+                L21 = jax.lax.linalg.triangular_solve(L11, P[:, C:, :], left_side=False, lower=True,
+                                                      transpose_a=True)
+                buf = buf.at[b.uidx].add(-jnp.einsum("qik,qjk->qij", L21, L21))
             out.append((L11, L21))
         return tuple(out)
 
@@ -528,33 +511,24 @@ class SparseCholesky(AbstractLinearSolver):
         for b, (L11, L21) in zip(self.buckets, Ls):
             Z = jax.lax.linalg.triangular_solve(L11, y[b.colv], left_side=True, lower=True)
             y = y.at[b.colv].set(Z)
-            y = y.at[b.rowv].add(-jnp.einsum("qik,qkm->qim", L21, Z))
-        return self._backward(Ls, y.at[-1].set(0.0))
+            if L21 is not None:
+                y = y.at[b.rowv].add(-jnp.einsum("qik,qkm->qim", L21, Z))
+        for b, (L11, L21) in reversed(list(zip(self.buckets, Ls))):
+            Z = y[b.colv]
+            if L21 is not None:
+                Z = Z - jnp.einsum("qik,qim->qkm", L21, y[b.rowv])
+            X = jax.lax.linalg.triangular_solve(L11, Z, left_side=True, lower=True, transpose_a=True)
+            y = y.at[b.colv].set(X)
+        return y[:-1]
 
     def _damped(self, system, damping):
         dd = damping * jnp.clip(system.diag, 1e-9, 1e32)
         return system.buf.at[self.diag_index].add(dd)
 
-    def _backward(self, Ls, y):
-        """``L^-T y`` for ``y`` ``(n + 1, m)`` (row ``n`` zero) from the factor ``Ls``."""
-        for b, (L11, L21) in reversed(list(zip(self.buckets, Ls))):
-            Z = y[b.colv] - jnp.einsum("qik,qim->qkm", L21, y[b.rowv])
-            X = jax.lax.linalg.triangular_solve(L11, Z, left_side=True, lower=True, transpose_a=True)
-            y = y.at[b.colv].set(X)
-        return y[:-1]
-
     def solve(self, problem, system: SparseSystem, damping):
-        """The damped step by one bordered factorisation (``g`` in the rhs row: the forward
-        substitution comes out of the factor) and one backward sweep."""
         free = problem.free_mask()
-        buf = self._damped(system, damping).at[self.rhs_index].set(system.g)
-        Ls = self._factor(buf)
-        y = jnp.zeros((self.num_variables + 1, 1), buf.dtype)
-        for b, (L11, L21) in zip(self.buckets, Ls):
-            yb = jnp.take_along_axis(L21, b.rhsrow[:, None, None], axis=1)[:, 0, :]   # (nb, C)
-            y = y.at[b.colv].set(yb[:, :, None])
-        y = y.at[-1].set(0.0)
-        return -self._backward(Ls, y)[:, 0] * free
+        Ls = self._factor(self._damped(system, damping))
+        return -self._solve_factored(Ls, system.g[:, None])[:, 0] * free
 
     def solve_rhs(self, problem, system: SparseSystem, rhs):
         free = problem.free_mask()

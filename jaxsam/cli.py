@@ -334,6 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     configure(args.verbose - args.quiet)
     from .cache import enable_compilation_cache
     enable_compilation_cache()      # $JAXSAM_CACHE_DIR, default ~/.cache/jaxsam/xla ("off" disables)
+    # JAX's CPU LAPACK kernels (small Cholesky / triangular solves) run on scipy's OpenBLAS,
+    # whose own thread pool only adds contention to XLA's threads (500x slower under load);
+    # $OPENBLAS_NUM_THREADS, when set, wins
+    from .montecarlo.runner import limit_blas_threads
+    limit_blas_threads(int(os.environ.get("OPENBLAS_NUM_THREADS", "1") or 1))
     with command_context(name, args):
         return run_guarded(name, module.run, args, debug, hard)
 

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .ekf import ekf_slam
-from .metrics import ate, point_nees, pose_error, pose_nees, rpe
+from .metrics import ate, filtering_errors, point_nees, pose_error, pose_nees, rpe
 from .sam import sam_at_epochs
 
 __all__ = ["filter_trial", "sam_trial", "make_trial_fn"]
@@ -60,18 +60,12 @@ def sam_trial(layout, trial, epochs, linear_solver=None, solver=None, epoch_batc
     epochs = np.asarray(epochs)
     r = sam_at_epochs(layout, trial, epochs, solver=solver, keep_poses=True, linear_solver=linear_solver,
                       epoch_batch=epoch_batch)
-    xt = trial.truth[epochs]
     valid = jnp.asarray(layout.first_seen)[None, :] <= jnp.asarray(epochs)[:, None]
-    e = pose_error(xt, r.pose)
     last = int(epochs[-1])
     smooth = r.poses[-1][: last + 1]
     tr, rr = rpe(trial.truth[: last + 1], smooth)
-    return dict(nees_pose=pose_nees(xt, r.pose, r.pose_cov),
-                nees_landmarks=point_nees(jnp.broadcast_to(layout.landmarks, r.landmarks.shape), r.landmarks,
-                                          r.landmark_cov, valid),
-                pos_err2=jnp.sum(e[:, :2] ** 2, -1), heading_err=e[:, 2],
-                sigma_heading=jnp.sqrt(r.pose_cov[:, 2, 2]),
-                ate=jnp.sqrt(jnp.mean(jnp.sum(e[:, :2] ** 2, -1))),
+    return dict(**filtering_errors(trial.truth[epochs], r.pose, r.pose_cov, layout.landmarks, r.landmarks,
+                                   r.landmark_cov, valid),
                 ate_smoothed=ate(trial.truth[1: last + 1], smooth[1:]),
                 rpe_trans=tr, rpe_rot=rr, iterations=r.iterations, status=r.status, cost=r.cost)
 

@@ -25,7 +25,7 @@ from .chi2 import anees_bounds
 
 __all__ = ["pose_error", "pose_nees", "point_nees", "ate", "rpe", "anees", "fraction_inside",
            "consistency_summary", "align_se2", "aligned_rmse", "relative_error", "chi2_by_group",
-           "chi2_per_dof_bounds", "estimator_metrics"]
+           "chi2_per_dof_bounds", "estimator_metrics", "filtering_errors"]
 
 
 def pose_error(truth, est):
@@ -202,3 +202,24 @@ def estimator_metrics(res, summary: dict) -> dict:
         compile_seconds=res.compile_seconds, seconds=res.seconds,
         sigma_heading_final=float(np.mean(res["sigma_heading"][:, -1])),
         rms_heading_error_final=float(np.sqrt(np.mean(res["heading_err"][:, -1] ** 2))))
+
+
+def filtering_errors(truth, pose, pose_cov, landmarks_true, landmarks, landmark_cov, valid) -> dict:
+    """Per-epoch errors of a filtering estimate, shared by the EKF / SAM trial functions.
+
+    Args:
+        truth, pose: ``(E, 3)`` true and estimated poses at the evaluated epochs; ``pose_cov``
+            ``(E, 3, 3)``.
+        landmarks_true: ``(M, 2)``; landmarks, landmark_cov: ``(E, M, 2)``, ``(E, M, 2, 2)``;
+            valid: ``(E, M)`` landmarks seen by each epoch.
+
+    Returns ``nees_pose``, ``nees_landmarks``, ``pos_err2``, ``heading_err``,
+    ``sigma_heading`` (per epoch) and ``ate`` (RMS position error over the epochs, m).
+    """
+    e = pose_error(truth, pose)
+    pos2 = jnp.sum(e[:, :2] ** 2, -1)
+    return dict(nees_pose=pose_nees(truth, pose, pose_cov),
+                nees_landmarks=point_nees(jnp.broadcast_to(landmarks_true, landmarks.shape), landmarks,
+                                          landmark_cov, valid),
+                pos_err2=pos2, heading_err=e[:, 2], sigma_heading=jnp.sqrt(pose_cov[:, 2, 2]),
+                ate=jnp.sqrt(jnp.mean(pos2)))

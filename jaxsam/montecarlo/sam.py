@@ -663,20 +663,14 @@ def sam_every_epoch_trial(layout, trial, linear_solver=None, *, relinearize_ever
     """Per-epoch metrics of :func:`sam_every_epoch` (the entries of the filters' trial
     functions, at every epoch ``1..K-1``), plus ``ate_smoothed`` and RPE of the final
     smoothed trajectory."""
-    from .metrics import ate, point_nees, pose_error, pose_nees, rpe
+    from .metrics import ate, filtering_errors, rpe
     r = sam_every_epoch(layout, trial, linear_solver, relinearize_every=relinearize_every, gn_steps=gn_steps)
     K = layout.num_epochs
     ep = jnp.arange(1, K)
-    xt = trial.truth[1:]
     valid = jnp.asarray(layout.first_seen)[None, :] <= ep[:, None]
-    e = pose_error(xt, r.pose)
     tr, rr = rpe(trial.truth, r.poses)
-    return dict(nees_pose=pose_nees(xt, r.pose, r.pose_cov),
-                nees_landmarks=point_nees(jnp.broadcast_to(layout.landmarks, r.landmarks.shape), r.landmarks,
-                                          r.landmark_cov, valid),
-                pos_err2=jnp.sum(e[:, :2] ** 2, -1), heading_err=e[:, 2],
-                sigma_heading=jnp.sqrt(r.pose_cov[:, 2, 2]),
-                ate=jnp.sqrt(jnp.mean(jnp.sum(e[:, :2] ** 2, -1))),
+    return dict(**filtering_errors(trial.truth[1:], r.pose, r.pose_cov, layout.landmarks, r.landmarks,
+                                   r.landmark_cov, valid),
                 ate_smoothed=ate(trial.truth[1:], r.poses[1:]), rpe_trans=tr, rpe_rot=rr,
                 iterations=jnp.full((), gn_steps), status=jnp.zeros((), jnp.int32),
                 relinearized=r.relinearized)

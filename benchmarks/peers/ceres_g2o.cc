@@ -92,17 +92,23 @@ struct Whitened {
   double z_[NZ], W_[NW];
 };
 
+// The point (x, y) in the frame of pose xi: R_i^T ((x, y) - t_i).
+template <typename T>
+void InPoseFrame(const T* xi, const T& x, const T& y, T* px, T* py) {
+  using std::cos; using std::sin;
+  const T c = cos(xi[2]), s = sin(xi[2]);
+  const T dx = x - xi[0], dy = y - xi[1];
+  *px = c * dx + s * dy;
+  *py = -s * dx + c * dy;
+}
+
 // g2o EDGE_SE2 error t2v(z^-1 (x_i^-1 x_j)), whitened.
 struct Se2Residual : Whitened<3, 9> {
   using Whitened::Whitened;
   template <typename T>
   bool operator()(const T* xi, const T* xj, T* res) const {
-    using std::cos; using std::sin;
-    const T ci = cos(xi[2]), si = sin(xi[2]);
-    const T dx = xj[0] - xi[0], dy = xj[1] - xi[1];
-    // d = x_i^-1 x_j
-    const T px = ci * dx + si * dy;
-    const T py = -si * dx + ci * dy;
+    T px, py;  // d = x_i^-1 x_j
+    InPoseFrame(xi, xj[0], xj[1], &px, &py);
     const T pt = xj[2] - xi[2];
     // e = z^-1 d
     const double cz = std::cos(z_[2]), sz = std::sin(z_[2]);
@@ -119,11 +125,9 @@ struct XyResidual : Whitened<2, 4> {
   using Whitened::Whitened;
   template <typename T>
   bool operator()(const T* xi, const T* l, T* res) const {
-    using std::cos; using std::sin;
-    const T c = cos(xi[2]), s = sin(xi[2]);
-    const T dx = l[0] - xi[0], dy = l[1] - xi[1];
-    const T ex = c * dx + s * dy - z_[0];
-    const T ey = -s * dx + c * dy - z_[1];
+    T px, py;
+    InPoseFrame(xi, l[0], l[1], &px, &py);
+    const T ex = px - z_[0], ey = py - z_[1];
     res[0] = W_[0] * ex + W_[1] * ey;
     res[1] = W_[2] * ex + W_[3] * ey;
     return true;

@@ -13,6 +13,7 @@ landmarks. Same seed and size -> the same structure; other seeds -> other struct
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -28,12 +29,25 @@ from jaxsam.io.g2o import problem_to_g2o
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
 
 
+@functools.lru_cache(maxsize=8)
+def _simulator(steps: int, layout_seed: int):
+    """``(scenario, layout, key -> (data, joint init))``, made once per size and layout, the
+    simulation jit-compiled (op by op, 64 files of 2x100 took over 10 minutes)."""
+    import jax
+    sc = Scenario(num_steps=steps, seed=layout_seed)
+    layout = make_layout(sc)
+
+    def run(key):
+        data = simulate(key, sc, layout)
+        return data, joint_problem(sc, layout, data).init
+
+    return sc, layout, jax.jit(run)
+
+
 def two_vehicle_g2o(steps: int, seed: int, layout_seed: int | None = None) -> str:
     import jax
-    sc = Scenario(num_steps=steps, seed=seed if layout_seed is None else layout_seed)
-    layout = make_layout(sc)
-    data = simulate(jax.random.PRNGKey(seed), sc, layout)
-    cp = joint_problem(sc, layout, data)
+    sc, layout, run = _simulator(steps, seed if layout_seed is None else layout_seed)
+    data, init = run(jax.random.PRNGKey(seed))
     T = sc.num_steps
     noise = NoiseParams.from_scenario(sc)
     ids, inv = np.unique(np.concatenate(layout.obs_landmark), return_inverse=True)
@@ -48,10 +62,10 @@ def two_vehicle_g2o(steps: int, seed: int, layout_seed: int | None = None) -> st
                                jnp.concatenate([data.controls[0], data.controls[1]]), sc.dt, noise.motion),
               F.range_bearing_factors(pose, inv, r, b, noise.sigma_r, noise.sigma_beta)]
     problem = make_problem(2 * T, len(ids), groups, fixed_poses=[0])
-    anchor_q = cp.init.poses[2 * T + 1]
-    poses0 = jnp.concatenate([cp.init.poses[:T], compose(anchor_q[None], cp.init.poses[T:2 * T])])
+    anchor_q = init.poses[2 * T + 1]
+    poses0 = jnp.concatenate([init.poses[:T], compose(anchor_q[None], init.poses[T:2 * T])])
     del nP
-    return problem_to_g2o(problem, Values(poses0, cp.init.points))
+    return problem_to_g2o(problem, Values(poses0, init.points))
 
 
 def main(argv=None) -> int:

@@ -6,7 +6,9 @@
    structure, other seeds: ``make_two_vehicle_g2o.py``), runs
    ``python -m jaxsam.cli solve --batch FILES --json R`` in a subprocess (the CLI as users
    run it: its own ``compile_s`` and ``solve_s``) and GTSAM's native LM on every file in a
-   loop (``g2o_files.run_gtsam``: ``optimize()`` time summed over the files). Throughput
+   loop (``g2o_files.run_gtsam`` with native BearingRange factors, as ``bench_peers.py``:
+   ``optimize()`` time summed over the files; its Python-callback g2o factors took 70x
+   longer). Throughput
    ratio = GTSAM loop time / jaxsam batch solve time.
 2. ``--long N``: one 2xN file, ``jaxsam solve FILE --json`` against GTSAM's LM on it
    (time ratio), with both processes' peak RSS.
@@ -49,7 +51,7 @@ def _gtsam(paths, max_iters):
     tot, its, chi = 0.0, [], []
     for p in paths:
         g = read_g2o(p)
-        _, _, _, info = run_gtsam(g, p, max_iters)
+        _, _, _, info = run_gtsam(g, p, max_iters, landmarks="bearing-range")  # native C++ factors
         tot += info["solve_s"]
         its.append(info["iterations"])
         chi.append(info["final_gtsam_chi2"])

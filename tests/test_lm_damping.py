@@ -90,3 +90,33 @@ def test_chunked_solve_carries_the_damping(loop):
 def test_unknown_damping_rule_is_named():
     with pytest.raises(ValueError, match="damping_update"):
         LevenbergMarquardt(damping_update="x10")
+
+
+def test_warm_up_is_one_negligible_iteration(loop):
+    """``warm_up`` runs the compiled solve once at ``WARMUP_LAMBDA``: one iteration whose step
+    leaves the start unchanged to 1e-12 (so its cost is one iteration, whatever the problem),
+    and the timed solve after it is the plain solve."""
+    import dataclasses
+
+    import equinox as eqx
+
+    from jaxsam.datasets.g2o import WARMUP_LAMBDA, warm_up
+
+    p, init, c_ref, _ = loop
+    lm = LevenbergMarquardt(max_iters=50, linear_solver=DenseCholesky())
+    lm = dataclasses.replace(lm, initial_lambda=jnp.asarray(1e-8))
+    compiled = eqx.filter_jit(solve).lower(p, init, lm).compile()
+    seen = []
+
+    def run(s):
+        seen.append(float(s.initial_lambda))
+        out = compiled(p, init, s)
+        seen.append(out)
+        return out
+
+    assert warm_up(run, lm) > 0.0
+    lam, warm = seen
+    assert lam == WARMUP_LAMBDA and int(warm.iterations) == 1
+    np.testing.assert_allclose(np.asarray(warm.values.poses), np.asarray(init.poses), atol=1e-12)
+    sol = compiled(p, init, lm)
+    np.testing.assert_allclose(float(sol.cost), c_ref, rtol=1e-9)

@@ -135,12 +135,38 @@ def solve_graph(graph, solver, chunk_iters: int | None = None):
     return solve_chunked(graph.problem, graph.values, solver, chunk_iters)
 
 
+#: The damping of the warm-up run (:func:`warm_up`): one step of negligible length.
+WARMUP_LAMBDA = 1e20
+
+
+def warm_up(run, solver):
+    """Pay a compiled solve's one-time first-execution cost before it is timed.
+
+    XLA:CPU finishes setting up an executable on its first run, whatever the iterations: on
+    2026-12-17 (one idle core) about 0.08 s for Intel's sparse solve and 0.16 s for M3500's,
+    against 0.035 s and 0.16 s for the whole of the following solves. ``run(solver)`` calls the
+    compiled solve; with Levenberg-Marquardt it runs once with ``initial_lambda =``
+    :data:`WARMUP_LAMBDA` (one iteration whose step is negligible, result discarded); a
+    Gauss-Newton solve is run once in full. Returns the seconds spent (callers count them in
+    ``compile_s``: compile and load).
+    """
+    import dataclasses
+
+    import jax
+
+    t0 = time.perf_counter()
+    if hasattr(solver, "initial_lambda"):
+        solver = dataclasses.replace(solver, initial_lambda=jax.numpy.asarray(WARMUP_LAMBDA))
+    jax.block_until_ready(run(solver))
+    return time.perf_counter() - t0
+
+
 def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None):
     """:func:`jaxsam.horizontal.solve` in chunks of ``chunk_iters`` iterations, warm-started.
 
     One compiled call (the solver with ``max_iters = chunk_iters``) serves every chunk; the
     loop stops when a chunk converges or fails, or after ``solver.max_iters`` iterations in all
-    (rounded up to whole chunks). Each call runs through :func:`jaxsam.cli.run_interruptibly`:
+    (rounded up to whole chunks). ``compile_s`` includes :func:`warm_up`. Each call runs through :func:`jaxsam.cli.run_interruptibly`:
     under ``jaxsam`` a Ctrl-C ends the run within about a second (exit 130). Gauss-Newton gives the
     same iterates as one call; Levenberg-Marquardt carries its damping from chunk to chunk
     (``Solution.damping``; only Nielsen's ``nu`` restarts).
@@ -163,6 +189,7 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None)
     if hasattr(solver, "initial_lambda"):
         chunk = dataclasses.replace(chunk, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
     compiled = run_interruptibly(lambda: eqx.filter_jit(solve).lower(problem, values, chunk).compile())
+    run_interruptibly(lambda: warm_up(lambda s: compiled(problem, values, s), chunk))
     compile_s = time.perf_counter() - t0
     if progress is not None:
         progress("compiled", 0, float("nan"), compile_s)
@@ -205,7 +232,8 @@ def structure_difference(a, b) -> str | None:
 
 
 def solve_graphs(graphs, solver):
-    """Solve same-structure graphs in one vmapped call: ``(Solution (batched), compile_s, solve_s)``.
+    """Solve same-structure graphs in one vmapped call: ``(Solution (batched), compile_s, solve_s)``
+    (``compile_s`` includes :func:`warm_up`).
 
     Raises:
         ValueError: two graphs differ in structure (naming both files and the difference).
@@ -223,4 +251,16 @@ def solve_graphs(graphs, solver):
     stacked = stack_problems([g.problem for g in graphs])
     values = Values(jax.numpy.stack([g.values.poses for g in graphs]),
                     jax.numpy.stack([g.values.points for g in graphs]))
-    return timed_compiled(solve_batch, stacked, values, solver)
+    import dataclasses
+
+    import equinox as eqx
+
+    if hasattr(solver, "initial_lambda"):   # traced, so the warm-up's damping does not recompile
+        solver = dataclasses.replace(solver, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
+    t0 = time.perf_counter()
+    compiled = eqx.filter_jit(solve_batch).lower(stacked, values, solver).compile()
+    warm_up(lambda s: compiled(stacked, values, s), solver)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sol = jax.block_until_ready(compiled(stacked, values, solver))
+    return sol, compile_s, time.perf_counter() - t0

@@ -8,7 +8,9 @@ Single file::
 writes ``OUT.g2o`` (every input line kept, vertices with their optimised values) and prints
 (and with ``--json`` writes) ``initial_chi2``, ``final_chi2`` (g2o's ``sum e^T Omega e``),
 ``iterations``, ``converged``, ``status``, ``compile_s`` (ahead-of-time compilation of one
-chunk of iterations) and ``solve_s`` (wall time of all chunks). The solver runs in chunks of
+chunk of iterations, and its first execution: one iteration at huge damping, discarded, which
+pays XLA's one-time set-up of the executable, :func:`jaxsam.datasets.g2o.warm_up`) and
+``solve_s`` (wall time of all chunks). The solver runs in chunks of
 ``--chunk-iters`` iterations of the one compiled :func:`jaxsam.horizontal.solve`, each
 warm-started from the last, so Ctrl-C stops a long solve within one chunk (exit 130).
 

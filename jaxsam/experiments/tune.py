@@ -17,11 +17,11 @@
    start 3x off; the rest stay at their defaults.
 
 ``--quick`` fits at small settings (4 runs of 20 poses, 10 optimiser steps, no EKF, no
-standard errors); options given explicitly are kept. Measured (2026-12-17, 2 shared cores):
-with the compilation cache warm (a second run; the command line keeps it in
-``$JAXSAM_CACHE_DIR``) 52 s wall / 33 s CPU at load ~6 (339 s wall / 45 s CPU at load ~15);
-the first run compiles the loss gradient, 129-136 s of CPU (330 s wall at load ~6). The
-fit is a smoke test, not converged.
+standard errors); options given explicitly are kept. Measured (2026-12-17, one core of the
+2-core machine, idle): 28 s wall with the compilation cache warm (a second run; the command
+line keeps it in ``$JAXSAM_CACHE_DIR``); 111 s from an empty cache, of which ~75 s compile
+the loss gradient (one BFGS step: an LM solve, the exact-Newton polish, the Laplace terms
+and their implicit backward). The fit is a smoke test, not converged.
 
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """

@@ -83,7 +83,7 @@ def solver_costs(problem, *, candidates=("dense", "chain", "sparse", "pcg")) -> 
         out.append(SolverCost("chain", fl / CHAIN_RATE + SCAN_STEP * S, fl, 8.0 * (3 * S * b + b * b + 18 * S), ls))
     if "sparse" in candidates:
         ls = SparseCholesky(problem)
-        entries = float(ls.buf_size + sum(int(b.uidx.size) + int(b.gidx.size) for b in ls.buckets))
+        entries = float(ls.buf_size + sum(int(b.utgt.size) + int(b.gidx.size) for b in ls.buckets))
         t = ls.flops / SPARSE_RATE + SPARSE_STEP * len(ls.buckets) + SPARSE_ENTRY * entries
         out.append(SolverCost("sparse", t, ls.flops, 8.0 * entries, ls))
     if "pcg" in candidates:

@@ -354,7 +354,8 @@ class SparseSystem(NamedTuple):
 
 class _Bucket(eqx.Module):
     gidx: jax.Array   # (nb, C + R, C) buffer index of each panel entry (pads: zero slot)
-    uidx: jax.Array   # (nb, R, R) buffer index receiving -L21 L21^T (upper / pads: trash)
+    usel: jax.Array   # (u,) flat positions in the (nb, R, R) update -L21 L21^T that are kept
+    utgt: jax.Array   # (u,) their buffer indices, sorted (lower triangle, no pads)
     colv: jax.Array   # (nb, C) scalar columns (pads: n, a zero slot)
     rowv: jax.Array   # (nb, R) scalar rows (pads: n)
     pad: jax.Array    # (nb, C) 1.0 on padded columns
@@ -458,7 +459,13 @@ class SparseCholesky(AbstractLinearSolver):
                     if rs:
                         rr = st.rows[s]
                         uidx[q, :rs, :rs] = target(rr[:, None] + 0 * rr[None, :], rr[None, :] + 0 * rr[:, None])
-                buckets.append(_Bucket(*(jax.device_put(x.astype(np.int32)) for x in (gidx, uidx, colv, rowv)),
+                # only the lower-triangle, unpadded entries of the update are scattered (22% of
+                # the R x R blocks on M3500): XLA's CPU scatter is serial, per element
+                uflat = uidx.reshape(-1)
+                keep = np.nonzero(uflat != TRASH)[0]
+                keep = keep[np.argsort(uflat[keep], kind="stable")]
+                buckets.append(_Bucket(*(jax.device_put(x.astype(np.int32))
+                                         for x in (gidx, keep, uflat[keep], colv, rowv)),
                                        jax.device_put(pad)))
         self.num_variables = n
         self.group_sizes = tuple(sizes)
@@ -498,10 +505,11 @@ class SparseCholesky(AbstractLinearSolver):
             A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - eye) + b.pad[:, :, None] * eye
             L11 = jnp.linalg.cholesky(A11)
             L21 = None
-            if b.uidx.shape[-1]:
+            if b.gidx.shape[1] > C:
                 L21 = jax.lax.linalg.triangular_solve(L11, P[:, C:, :], left_side=False, lower=True,
                                                       transpose_a=True)
-                buf = buf.at[b.uidx].add(-jnp.einsum("qik,qjk->qij", L21, L21))
+                U = jnp.einsum("qik,qjk->qij", L21, L21).reshape(-1)
+                buf = buf.at[b.utgt].add(-U[b.usel], indices_are_sorted=True)
             out.append((L11, L21))
         return tuple(out)
 

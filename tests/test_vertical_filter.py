@@ -134,7 +134,8 @@ def _numpy_kf(vehicle, params, prior_mean, prior_cov, dt, imu, gyro):
                   [0, 1, -dt * k, -dt * c, 0],
                   [0, 0, 0, 0, 1.0]])
     G = np.array([[dt, 0, 0], [1, 0, 0], [dt, -dt, 0], [1, -1, 0], [0, 0, 1.0]])
-    Qw = np.diag([params.body ** 2 * dt, params.alpha_rate ** 2, params.bias ** 2 * dt])
+    # at rest (dx = 0) the wheel line cannot turn: no wheel-line rate noise
+    Qw = np.diag([params.body ** 2 * dt, 0.0, params.bias ** 2 * dt])
     H = np.array([[1, 0, 0, 0, 1.0], [0, 1, 0, 0, 0]])
     R = np.diag([params.imu_rest ** 2, params.gyro ** 2])
     x, P, nll, xs, Ps = prior_mean.copy(), prior_cov.copy(), 0.0, [], []

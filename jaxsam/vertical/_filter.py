@@ -131,7 +131,7 @@ class Prior(NamedTuple):
 
 
 def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.0,
-                  sigma_suspension: float = 0.5 * DEG, sigma_alpha: float = 0.02 * DEG,
+                  sigma_suspension: float = 0.5 * DEG, sigma_alpha: float | None = None,
                   sigma_rate: float = 0.2 * DEG, sigma_bias: float = 0.5 * DEG,
                   sigma_d: float = 0.05, sigma_h: float = 0.02, sigma_slope: float = 0.5 * DEG,
                   patch_sigma: float = 0.002, patch_slope_sigma: float = 0.1 * DEG) -> Prior:
@@ -140,8 +140,14 @@ def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.
     :func:`jaxsam.vertical.roughness_prior_sigmas`, which widens them to cover the terrain).
 
     ``theta_r = alpha + theta_s`` with independent ``alpha`` (wheel line) and ``theta_s``,
-    so ``theta_r`` and ``theta_s`` are correlated.
+    so ``theta_r`` and ``theta_s`` are correlated. ``sigma_alpha`` (rad) defaults to what
+    the start patch allows: its rear- and front-wheel heights independent with std
+    ``patch_sigma``, ``atan(sqrt(2) patch_sigma / wheel_dist)`` (0.27 deg for 2 mm). (It
+    was 0.02 deg, tighter than the patch; the wheel-line rate noise applied at rest hid
+    that until it was removed: the curb start's 2 mm texture then lost 2 of 20 runs.)
     """
+    if sigma_alpha is None:
+        sigma_alpha = float(np.arctan(np.sqrt(2.0) * patch_sigma / vehicle.wheel_dist))
     n = M.state_size(vehicle.n_lasers)
     mean = np.zeros(n)
     cov = np.zeros((n, n))

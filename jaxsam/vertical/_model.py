@@ -344,7 +344,9 @@ def process_noise_std(params: NoiseParams, u: StepInput, moved: Array, dz_var: A
     moved = jnp.abs(moved) + 0.005  # floor: the beam footprint is never a point on a line
     robot = jnp.stack([
         params.body * jnp.sqrt(u.dt),
-        jnp.sqrt(params.alpha_rate ** 2 + alpha_var),
+        # the wheel-line rate is predicted from the grid slopes times the speed: at rest it
+        # is exactly zero (the wheels stand still), so its error is only applied while moving
+        jnp.where(u.dx != 0.0, jnp.sqrt(params.alpha_rate ** 2 + alpha_var), 0.0),
         jnp.sqrt(dz_var + 1e-12),
         params.bias * jnp.sqrt(u.dt),
     ])

@@ -349,7 +349,10 @@ def test_rough_terrain_regression_six_drives():
     one is lost (drive 4: its IMU bias is -0.88 deg, 1.8 sigma, on a start that is not
     level, so the rest phase cannot estimate it; the filter's pitch sigma falls to
     0.42 deg, below the bias sigma of 0.49 deg, which no sensor justifies: the map re-read
-    as independent information, left for later)."""
+    as independent information, left for later). Since consecutive cells of one laser's
+    track are taken as correlated where the front wheel crosses them
+    (``FilterConfig.track_window``), that lost drive is worse (RMS 1.15 -> 1.45 deg, max
+    1.64 -> 2.12 deg) and the other five are unchanged (RMS 0.62 deg, max 1.37 deg)."""
     vehicle = V.Vehicle()
     drive = SV.DriveConfig(duration=20.0)
     sig, ell = 0.03, 0.3
@@ -371,5 +374,8 @@ def test_rough_terrain_regression_six_drives():
     sd = np.sqrt(np.asarray(out.var[..., 0]))
     lost = np.asarray(V.lost_track(err, sd, drive.dt).lost)
     np.testing.assert_array_equal(np.flatnonzero(lost), [4])     # was [0, 1, 2, 4, 5]
-    assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.8          # 0.72 (was 1.22)
-    assert np.rad2deg(np.max(np.abs(err))) < 1.8                 # 1.63 (was 2.90)
+    kept = np.arange(6) != 4
+    assert np.rad2deg(np.sqrt(np.mean(err[kept] ** 2))) < 0.7    # 0.62
+    assert np.rad2deg(np.max(np.abs(err[kept]))) < 1.5           # 1.37
+    assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.9          # 0.82 (0.72 before, was 1.22)
+    assert np.rad2deg(np.max(np.abs(err))) < 2.3                 # 2.12 (1.63 before, was 2.90)

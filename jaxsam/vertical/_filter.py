@@ -210,6 +210,12 @@ class FilterConfig(eqx.Module):
             in a row by each group.
         schmidt_bias: estimate the IMU bias only at rest; while moving keep it as a Schmidt
             "consider" parameter (zero gain, covariances exact by the Joseph update).
+        track_window: two grid cells written by one laser within this many seconds are
+            consecutive writes of one element track: where the front wheel crosses from one
+            to the other, their height errors are taken as equal up to the difference of
+            their variances (not independent). 0.2 s: the hit sweeps a 5 cm cell in about
+            2 steps of 0.05 s on level ground at 0.5 m/s, in up to 4 where it slows (uphill,
+            a pitching body).
         disabled: measurement groups to ignore (names from ``group_labels``, or
             ``"grid"`` for all grid rows), for ablations.
     """
@@ -233,6 +239,7 @@ class FilterConfig(eqx.Module):
     disabled: tuple = eqx.field(default=(), static=True)
     grid_correlation: float = eqx.field(default=0.3, static=True)
     schmidt_bias: bool = eqx.field(default=True, static=True)
+    track_window: float = eqx.field(default=0.2, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -499,7 +506,16 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     # between a laser-1 and a laser-0 cell move h_0, h_1 by 2 cm in one step while their
     # sigma shrank, and the pitch by 0.45 deg (curb, 3 of 20 runs lost; the NEES of theta_s,
     # h_i, s_i grew linearly with time on level ground).
-    cell_var = f1["var_h"] + f2["var_h"] + jnp.abs(f2["acc0"] - f1["acc0"])
+    # Two cells written by one laser within cfg.track_window seconds are consecutive writes
+    # of one element track: their height errors are that element's error at two nearby
+    # times, nearly the same, so their difference has the variance |var_1 - var_2|, not
+    # var_1 + var_2. (Independent errors there, as before, put twice a cell's variance on
+    # every h_i at every crossing on smooth ground, and the gyro sigma fitted by the NLL
+    # absorbed it: 0.57 of the truth; 0.82 with a 2-step window, 0.93 with 4 steps.)
+    track = (f1["writer"] == f2["writer"]) & (f1["writer"] < nl) & (f1["writer"] >= 0) \
+        & (jnp.abs(f2["step"] - f1["step"]) * dt <= cfg.track_window + 1e-9)
+    pair_var = jnp.where(track, jnp.abs(f1["var_h"] - f2["var_h"]), f1["var_h"] + f2["var_h"])
+    cell_var = pair_var + jnp.abs(f2["acc0"] - f1["acc0"])
     dz_var = dx * dx * vs_f + jnp.where(both, crossed * (params.height ** 2 * cfg.grid_resolution
                                                          + cell_var), 0.0)
     scale = dx / (b * cos_a * dt)

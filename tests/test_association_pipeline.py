@@ -128,11 +128,12 @@ def test_experiment_tiny(tmp_path):
     m = env["metrics"]
     assert [e["outlier_rate"] for e in m["sweep"]] == [0.0, 0.2]
     # Reference run (seed 0, CPU, x64): every rendezvous and landmark decision right at both
-    # rates, joint map RMSE 0.284 m, the oracle's (true associations) to 1e-6.
+    # rates, joint map RMSE 0.347 m, equal to the oracle's (true associations). (0.284 m before
+    # the simulator's slip draws got their own key, issue 19: other noise, another map.)
     for e in m["sweep"]:
         assert e["rendezvous_precision"] == 1.0 and e["rendezvous_recall"] == 1.0, e
         assert e["landmark_association_f1"] == 1.0, e
-        assert e["joint_map_rmse"] == pytest.approx(0.284, abs=0.02)
+        assert e["joint_map_rmse"] == pytest.approx(0.347, abs=0.02)
         assert e["joint_map_rmse"] == pytest.approx(e["joint_map_rmse_oracle"], rel=0.01)
     assert m["all_rejected_case"]["aligned"] is False and m["all_rejected_case"]["warned"] is True
     assert (tmp_path / "association_sweep.png").stat().st_size > 10_000

@@ -13,6 +13,10 @@
 2. ``--long N``: one 2xN file, ``jaxsam solve FILE --json`` against GTSAM's LM on it
    (time ratio), with both processes' peak RSS.
 
+3. ``--memory N [N ...]``: for 2xN files, the solve's own memory from XLA's buffer assignment
+   of the compiled ``jaxsam solve`` chunk (``memory_analysis()``: temporaries and arguments,
+   MB), in this process (the peak RSS of item 2 includes the compiler and the runtime).
+
 Prints a table and the load average; ``--json`` writes the figures.
 """
 
@@ -58,12 +62,39 @@ def _gtsam(paths, max_iters):
     return tot, its, chi
 
 
+def solve_memory(steps: int) -> dict:
+    """XLA's buffer assignment of the compiled solve chunk ``jaxsam solve`` runs on a generated
+    2x``steps`` file (same solver choice, 10 iterations): temporaries and arguments in MB."""
+    import dataclasses
+
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    from make_two_vehicle_g2o import two_vehicle_g2o
+
+    from jaxsam.horizontal import solve
+    from jaxsam.horizontal.auto import make_solver
+    from jaxsam.io.g2o import read_g2o
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "f.g2o"
+        path.write_text(two_vehicle_g2o(steps, 1, layout_seed=1))
+        g = read_g2o(path)
+    solver = make_solver("lm", 100, "auto", g.problem)
+    chunk = dataclasses.replace(solver, max_iters=10, initial_lambda=jnp.asarray(1e-8))
+    dyn, static = eqx.partition((g.problem, g.values, chunk), eqx.is_array)
+    m = jax.jit(lambda d: solve(*eqx.combine(d, static))).lower(dyn).compile().memory_analysis()
+    return {"steps": steps, "linear_solver": type(solver.linear_solver).__name__,
+            "temp_mb": m.temp_size_in_bytes / 2 ** 20, "argument_mb": m.argument_size_in_bytes / 2 ** 20}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batch", type=int, default=64)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--long", type=int, default=5000, help="poses per vehicle of the long file (0: skip)")
     ap.add_argument("--max-iters", type=int, default=100)
+    ap.add_argument("--memory", type=int, nargs="*", default=[],
+                    help="poses per vehicle of files whose solve memory (XLA buffer assignment) is reported")
     ap.add_argument("--json")
     a = ap.parse_args(argv)
     from make_two_vehicle_g2o import main as make_files
@@ -97,6 +128,11 @@ def main(argv=None) -> int:
                   f"{rep.get('linear_solver')}, compile {rep['compile_s']:.1f} s, peak RSS {rss:.0f} MB), "
                   f"GTSAM {g_s:.3f} s ({g_its[0]} it): {rep['solve_s'] / g_s:.2f}x (load {os.getloadavg()[0]:.2f})",
                   flush=True)
+    if a.memory:
+        rows["memory"] = [solve_memory(n) for n in a.memory]
+        for r in rows["memory"]:
+            print(f"memory 2x{r['steps']}: {r['linear_solver']}, temporaries {r['temp_mb']:.1f} MB, "
+                  f"arguments {r['argument_mb']:.1f} MB", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=2))
     return 0

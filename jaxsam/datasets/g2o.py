@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["solve_graph", "solve_chunked", "solve_graphs", "structure_difference",
-           "timed_compiled", "solution_report", "read_graph", "check_outputs", "ChunkProgress"]
+           "timed_compiled", "solution_report", "read_graph", "check_outputs", "ChunkProgress",
+           "warm_up", "compile_warm", "traced_damping", "WARMUP_LAMBDA"]
 
 
 def read_graph(path, missing_vertices: str = "error", init: str | None = None):
@@ -161,6 +162,29 @@ def warm_up(run, solver):
     return time.perf_counter() - t0
 
 
+def traced_damping(solver):
+    """A Levenberg-Marquardt ``solver`` with ``initial_lambda`` as an array (an input of the
+    compiled solve, so another damping does not recompile); other solvers unchanged."""
+    import dataclasses
+
+    import jax
+
+    if not hasattr(solver, "initial_lambda"):
+        return solver
+    return dataclasses.replace(solver, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
+
+
+def compile_warm(jitted, problem, values, solver):
+    """``jitted(problem, values, solver)`` compiled ahead of time and run once by
+    :func:`warm_up`: ``(compiled, solver, seconds)``, the solver through
+    :func:`traced_damping` (call ``compiled`` with it, or with another solver so converted)."""
+    t0 = time.perf_counter()
+    solver = traced_damping(solver)
+    compiled = jitted.lower(problem, values, solver).compile()
+    warm_up(lambda s: compiled(problem, values, s), solver)
+    return compiled, solver, time.perf_counter() - t0
+
+
 def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None):
     """:func:`jaxsam.horizontal.solve` in chunks of ``chunk_iters`` iterations, warm-started.
 
@@ -185,12 +209,8 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None)
     if chunk_iters < 1:
         raise ValueError(f"--chunk-iters must be >= 1, got {chunk_iters}")
     chunk = dataclasses.replace(solver, max_iters=min(int(chunk_iters), solver.max_iters))
-    t0 = time.perf_counter()
-    if hasattr(solver, "initial_lambda"):
-        chunk = dataclasses.replace(chunk, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
-    compiled = run_interruptibly(lambda: eqx.filter_jit(solve).lower(problem, values, chunk).compile())
-    run_interruptibly(lambda: warm_up(lambda s: compiled(problem, values, s), chunk))
-    compile_s = time.perf_counter() - t0
+    compiled, chunk, compile_s = run_interruptibly(
+        lambda: compile_warm(eqx.filter_jit(solve), problem, values, chunk))
     if progress is not None:
         progress("compiled", 0, float("nan"), compile_s)
     t0 = time.perf_counter()
@@ -251,16 +271,9 @@ def solve_graphs(graphs, solver):
     stacked = stack_problems([g.problem for g in graphs])
     values = Values(jax.numpy.stack([g.values.poses for g in graphs]),
                     jax.numpy.stack([g.values.points for g in graphs]))
-    import dataclasses
-
     import equinox as eqx
 
-    if hasattr(solver, "initial_lambda"):   # traced, so the warm-up's damping does not recompile
-        solver = dataclasses.replace(solver, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
-    t0 = time.perf_counter()
-    compiled = eqx.filter_jit(solve_batch).lower(stacked, values, solver).compile()
-    warm_up(lambda s: compiled(stacked, values, s), solver)
-    compile_s = time.perf_counter() - t0
+    compiled, solver, compile_s = compile_warm(eqx.filter_jit(solve_batch), stacked, values, solver)
     t0 = time.perf_counter()
     sol = jax.block_until_ready(compiled(stacked, values, solver))
     return sol, compile_s, time.perf_counter() - t0

@@ -506,21 +506,14 @@ def solve_timed(problem, values, solver):
     (:func:`jaxsam.datasets.g2o.warm_up`, counted in ``compile_s``). Returns
     ``(solution, run_s, compile_s)``.
     """
-    import dataclasses
+    from .g2o import compile_warm, traced_damping
 
-    from .g2o import warm_up
-
-    values = check_values(problem, values)
-    if hasattr(solver, "initial_lambda"):   # traced: the warm-up's damping does not recompile
-        solver = dataclasses.replace(solver, initial_lambda=jnp.asarray(float(solver.initial_lambda)))
+    values, solver = check_values(problem, values), traced_damping(solver)
     leaves, tree = jax.tree.flatten((problem, values, solver))
     key = (tree, tuple((np.shape(x), str(getattr(x, "dtype", type(x)))) for x in leaves))
     compile_s = 0.0
     if key not in _COMPILED:
-        t = time.perf_counter()
-        _COMPILED[key] = _SOLVE_NO_ADJOINT.lower(problem, values, solver).compile()
-        warm_up(lambda s: _COMPILED[key](problem, values, s), solver)
-        compile_s = time.perf_counter() - t
+        _COMPILED[key], _, compile_s = compile_warm(_SOLVE_NO_ADJOINT, problem, values, solver)
     t = time.perf_counter()
     sol = _COMPILED[key](problem, values, solver)
     jax.block_until_ready(sol.values)

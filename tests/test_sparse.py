@@ -207,3 +207,26 @@ def test_auto_picks_non_dense_above_a_size_threshold():
     ls = choose_linear_solver(big)
     assert not isinstance(ls, DenseCholesky)
     assert type(ls).__name__ in ("SparseCholesky", "ChainSchur")
+
+
+def test_unrolled_schedule_matches_scan_and_dense(loop):
+    """The two compiled forms of one factorisation: ``"unrolled"`` (one kernel set per bucket)
+    and the default ``"scan"`` (padded classes in ``lax.scan``) give the dense step and logdet."""
+    p, v, scan = loop
+    unrolled = SparseCholesky(p, leaf_size=4, schedule="unrolled")
+    assert unrolled.num_steps == len(unrolled.phases) and len(scan.phases) <= 3
+    assert scan.num_steps >= 1 and all(len(ph.classes) <= 4 for ph in scan.phases)
+
+    @eqx.filter_jit
+    def go(ls):
+        s = ls.build(p, linearize(p, v))
+        return ls.solve(p, s, 1e-3), ls.logdet(p, s)
+
+    dense = DENSE.build(p, linearize(p, v))
+    ref = DENSE.solve(p, dense, 1e-3), logdet_spd(dense.H)
+    for ls in (unrolled, scan):
+        step, ld = go(ls)
+        _close(step, ref[0])
+        assert abs(float(ld) - float(ref[1])) <= 1e-10 * abs(float(ref[1]))
+    with pytest.raises(ValueError, match="schedule"):
+        SparseCholesky(p, schedule="loop")

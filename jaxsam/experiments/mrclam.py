@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..horizontal.auto import LINEAR_SOLVERS
 from ..datasets import mrclam as D
 from ..datasets.mrclam import log as _log
 from ..io.atomic import check_folder_writable
@@ -40,7 +41,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="robot subjects to use (default: all with odometry)")
     parser.add_argument("--train-fraction", type=float, default=0.2,
                         help="fraction of each robot's keyframes whose ground truth sets the noise")
-    parser.add_argument("--linear-solver", choices=("auto", "dense", "chain", "sparse", "pcg"), default="auto",
+    parser.add_argument("--linear-solver", choices=LINEAR_SOLVERS, default="auto",
                         help="linear solver of the Levenberg-Marquardt step (auto: chain, or pcg "
                         "when the chain's border is expensive, as with five robots' rendezvous)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")

@@ -83,8 +83,9 @@ def solver_costs(problem, *, candidates=("dense", "chain", "sparse", "pcg")) -> 
         out.append(SolverCost("chain", fl / CHAIN_RATE + SCAN_STEP * S, fl, 8.0 * (3 * S * b + b * b + 18 * S), ls))
     if "sparse" in candidates:
         ls = SparseCholesky(problem)
-        entries = float(ls.buf_size + sum(int(b.utgt.size) + int(b.gidx.size) for b in ls.buckets))
-        t = ls.flops / SPARSE_RATE + SPARSE_STEP * len(ls.buckets) + SPARSE_ENTRY * entries
+        entries = float(ls.buf_size + sum(int(c.gidx.size) for ph in ls.phases for c in ph.classes)
+                        + sum(int(ph.steps.utgt.size) for ph in ls.phases))
+        t = ls.flops / SPARSE_RATE + SPARSE_STEP * ls.num_steps + SPARSE_ENTRY * entries
         out.append(SolverCost("sparse", t, ls.flops, 8.0 * entries, ls))
     if "pcg" in candidates:
         e = _jac_entries(problem)
@@ -115,14 +116,16 @@ def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense"
     return costs[0].solver
 
 
-LINEAR_SOLVERS = ("auto", "dense", "chain", "sparse", "pcg")
+LINEAR_SOLVERS = ("auto", "dense", "chain", "sparse", "sparse-unrolled", "pcg")
 
 
 def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
     """A linear solver from its command-line name (``LINEAR_SOLVERS``).
 
     ``"auto"`` is :func:`choose_linear_solver` (``dense=False`` leaves dense Cholesky out);
-    ``"chain"`` and ``"sparse"`` analyse ``problem``'s structure.
+    ``"chain"`` and ``"sparse"`` analyse ``problem``'s structure; ``"sparse-unrolled"`` is
+    :class:`~jaxsam.horizontal.sparse.SparseCholesky` with ``schedule="unrolled"`` (a faster
+    step, a much longer compile: for many solves of one structure).
 
     Raises:
         ValueError: an unknown name, or a structured solver asked for without a problem.
@@ -130,7 +133,7 @@ def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
     name = "chain" if name == "structured" else name
     if name not in LINEAR_SOLVERS:
         raise ValueError(f"unknown linear solver {name!r} ({', '.join(LINEAR_SOLVERS)})")
-    if name in ("auto", "chain", "sparse") and problem is None:
+    if name in ("auto", "chain", "sparse", "sparse-unrolled") and problem is None:
         raise ValueError(f"the {name} linear solver needs the problem (its structure)")
     if name == "dense":
         return DenseCholesky()
@@ -140,6 +143,8 @@ def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
         return ChainSchur(problem)
     if name == "sparse":
         return SparseCholesky(problem)
+    if name == "sparse-unrolled":
+        return SparseCholesky(problem, schedule="unrolled")
     cands = ("dense", "chain", "sparse", "pcg") if dense else ("chain", "sparse", "pcg")
     return choose_linear_solver(problem, candidates=cands)
 

@@ -20,6 +20,14 @@ variables. :class:`SparseCholesky` factors ``P H P^T = L L^T`` in pure JAX:
   ``cholesky(A11)``, ``L21 = A21 L11^-T``, and scatter-add ``-L21 L21^T`` into the
   ancestors' panels (static index maps). The forward and backward triangular solves run
   the same schedule.
+- **Compiled form** (``schedule``): ``"unrolled"`` emits every bucket as its own kernels
+  (about ten each: the fastest step, but XLA compiles ~0.9 s per bucket, 27-66 s for Intel
+  and M3500). ``"scan"`` (default) pads the buckets to a few panel classes and runs them as
+  ``lax.scan`` steps that ``lax.switch`` to their class: one set of kernels per class and
+  phase (a range of levels), so compile no longer grows with the bucket count (Intel 12 s,
+  M3500 12.6 s through ``jaxsam solve``), at 2-3x the factorisation time (M3500 ~50 against
+  ~20 ms; padding and per-step overhead). The scatters run outside the switch, with the
+  same shapes in every class: inside a branch XLA copies the updated buffer at every step.
 
 Cost per factorisation: ``sum_s (c^3/3 + r c^2 + r^2 c)`` flops over the supernodes (see
 :meth:`SparseCholesky.flops`), in ``~2 * height`` batched steps; memory ``sum_s (c + r) c``.
@@ -352,13 +360,141 @@ class SparseSystem(NamedTuple):
     diag: jax.Array
 
 
-class _Bucket(eqx.Module):
-    gidx: jax.Array   # (nb, C + R, C) buffer index of each panel entry (pads: zero slot)
-    usel: jax.Array   # (u,) flat positions in the (nb, R, R) update -L21 L21^T that are kept
-    utgt: jax.Array   # (u,) their buffer indices, sorted (lower triangle, no pads)
-    colv: jax.Array   # (nb, C) scalar columns (pads: n, a zero slot)
-    rowv: jax.Array   # (nb, R) scalar rows (pads: n)
-    pad: jax.Array    # (nb, C) 1.0 on padded columns
+class _Class(eqx.Module):
+    """One padded panel shape ``(NB, C, R)``: the stacked gather tables of its ``S`` steps."""
+
+    gidx: jax.Array   # (S, NB, C + R, C) buffer index of each panel entry (pads: zero slot)
+    colv: jax.Array   # (S, NB, C) scalar columns (pads: n, a zero slot)
+    rowv: jax.Array   # (S, NB, R) scalar rows (pads: n)
+    pad: jax.Array    # (S, NB, C) 1.0 on padded columns
+
+
+class _Steps(eqx.Module):
+    """The schedule, one row per step (same shapes for every class: the scatters run outside
+    ``lax.switch``, where XLA updates the buffers in place; inside a branch it copies them)."""
+
+    cls: jax.Array    # (T,) class of each step
+    slot: jax.Array   # (T,) its row in that class's tables
+    usel: jax.Array   # (T, U) flat positions in the step's (NB, R, R) update -L21 L21^T kept
+    utgt: jax.Array   # (T, U) their buffer indices, sorted (lower triangle; pads: trash slot)
+    vidx: jax.Array   # (T, V) the step's solve rows: its columns then rows per panel (pads: n)
+
+
+class _Phase(eqx.Module):
+    classes: tuple    # _Class per padded panel shape used in this phase
+    steps: _Steps
+
+
+#: Cost model of one scan step (nanoseconds on one CPU core, measured on M3500's factor): a
+#: fixed overhead; per padded panel entry gathered and factored; per entry of the step's row of
+#: ``L`` (the phase's width W: written, then read by both solves); per update entry scattered (U).
+_STEP_NS, _PANEL_NS, _W_NS, _U_NS, _FLOP_NS = 5000.0, 6.0, 4.0, 10.0, 0.2
+#: A class's weight against compile time (ns of run time per factorisation it must save).
+_CLASS_NS = 2e5
+
+
+def _merge_shapes(buckets, max_classes):
+    """Merge the buckets' padded ``(C, R)`` into at most ``max_classes`` shapes (greedy: the pair
+    whose union adds the least padded work). ``buckets``: ``(level, members, C, R)``. Returns
+    the class of each bucket and the classes' ``(C, R)``."""
+    groups = {}
+    for i, (_, ss, C, R) in enumerate(buckets):
+        groups.setdefault((C, R), []).append(i)
+
+    def work(C, R, members):
+        return sum(buckets[i][1].size for i in members) * _panel_cost(C, R)
+
+    cl = [(C, R, m, work(C, R, m)) for (C, R), m in groups.items()]
+    while len(cl) > max(1, int(max_classes)):
+        top = None
+        for a in range(len(cl)):
+            for b in range(a + 1, len(cl)):
+                C, R, m = max(cl[a][0], cl[b][0]), max(cl[a][1], cl[b][1]), cl[a][2] + cl[b][2]
+                inc = work(C, R, m) - cl[a][3] - cl[b][3]
+                if top is None or inc < top[0]:
+                    top = (inc, a, b, (C, R, m, work(C, R, m)))
+        _, a, b, merged = top
+        cl = [x for k, x in enumerate(cl) if k not in (a, b)] + [merged]
+    of = np.empty(len(buckets), np.int64)
+    for k, (_, _, m, _) in enumerate(cl):
+        of[m] = k
+    return of, [(C, R) for C, R, _, _ in cl]
+
+
+def _chunking(bidx, buckets, of, shapes, r, W, U):
+    """Steps of one phase for row width ``W`` and update count ``U``: per class ``NB`` (panels
+    per step, at most what fits both; the count that minimises the modelled cost of its buckets),
+    the steps ``[(class, supernodes)]``, the widest row and largest update used, and the cost."""
+    members = {}
+    for i in bidx:
+        members.setdefault(of[i], []).append(buckets[i][1].size)
+    NB = {}
+    for k, nbs in members.items():
+        C, R = shapes[k]
+        fit = max(1, min(W // ((C + R) * C), U // max(1, R * (R + 1) // 2)))
+        per = _FLOP_NS * _panel_cost(C, R) + _PANEL_NS * (C + R) * C
+        cands = {min(fit, x) for x in nbs} | {min(fit, -(-x // m)) for x in nbs for m in (2, 3, 4)}
+        NB[k] = min(cands, key=lambda q: sum(-(-x // q) * (_STEP_NS + q * per) for x in nbs))
+    steps, Um, cost = [], 1, 0.0
+    for i in bidx:
+        k, ss = of[i], buckets[i][1]
+        C, R = shapes[k]
+        for lo in range(0, ss.size, NB[k]):
+            part = ss[lo:lo + NB[k]]
+            steps.append((k, part))
+            Um = max(Um, int(np.sum(r[part] * (r[part] + 1) // 2)))
+            cost += _STEP_NS + NB[k] * (_FLOP_NS * _panel_cost(C, R) + _PANEL_NS * (C + R) * C)
+    Wm = max(NB[k] * (shapes[k][0] + shapes[k][1]) * shapes[k][0] for k in NB)
+    return NB, steps, Um, Wm, cost + len(steps) * (_W_NS * Wm + _U_NS * Um)
+
+
+def _phase_plan(buckets, r, max_classes, max_phases):
+    """Split the level-ordered buckets into at most ``max_phases`` phases (contiguous level ranges,
+    each its own scan with its own row width and update size), minimising the cost model
+    (:data:`_STEP_NS`); each phase merges its buckets' shapes into at most ``max_classes``.
+    Returns ``[(NB per class, steps, U, W, class shapes)]``."""
+    per_phase = max_classes > 0
+    if not per_phase:
+        g_of, g_shapes = _merge_shapes(buckets, -max_classes)
+    levels = np.unique([b[0] for b in buckets])
+    by_level = [[i for i, b in enumerate(buckets) if b[0] == lev] for lev in levels]
+    H = len(levels)
+    memo = {}
+
+    def best(a, b):                      # levels a..b-1 as one phase
+        if (a, b) not in memo:
+            bidx = [i for lv in by_level[a:b] for i in lv]
+            if per_phase:
+                sub, shp = _merge_shapes([buckets[i] for i in bidx], max_classes)
+                of = dict(zip(bidx, sub))
+            else:
+                of, shp = g_of, g_shapes
+            wmin = max((shp[of[i]][0] + shp[of[i]][1]) * shp[of[i]][0] for i in bidx)
+            umin = max(int(np.max(r[buckets[i][1]] * (r[buckets[i][1]] + 1) // 2)) for i in bidx)
+            out = None
+            for jw in range(3):
+                for ju in range(3):
+                    NB, steps, U, W, cost = _chunking(bidx, buckets, of, shp, r, wmin << jw, max(1, umin) << ju)
+                    cost += _CLASS_NS * len(shp)
+                    if out is None or cost < out[0]:
+                        out = (cost, (NB, steps, U, W, shp))
+            memo[a, b] = out
+        return memo[a, b]
+
+    # dynamic programme over split points: f[p][b] = best cost of levels 0..b-1 in p phases
+    INF = (float("inf"), None)
+    f = [[INF] * (H + 1) for _ in range(max_phases + 1)]
+    f[0][0] = (0.0, [])
+    for p in range(1, max_phases + 1):
+        for b in range(1, H + 1):
+            for a in range(b):
+                if f[p - 1][a][1] is None:
+                    continue
+                c, plan = best(a, b)
+                tot = f[p - 1][a][0] + c
+                if tot < f[p][b][0]:
+                    f[p][b] = (tot, f[p - 1][a][1] + [plan])
+    return min((f[p][H] for p in range(1, max_phases + 1)), key=lambda x: x[0])[1]
 
 
 class SparseCholesky(AbstractLinearSolver):
@@ -368,9 +504,18 @@ class SparseCholesky(AbstractLinearSolver):
     ``SparseCholesky(problem)``; it serves every problem with the same factor index arrays
     (Monte Carlo trials, a stacked batch).
 
+    Args:
+        problem: the structure to analyse.
+        leaf_size: variables per dissection leaf.
+        merge_slack: bucket merging within a level (flop-equivalents of one batched step).
+        schedule: ``"scan"`` (short compile, default) or ``"unrolled"`` (fast step, long
+            compile: for many solves of one structure); see the module docstring.
+        max_classes, max_phases: ``"scan"``: padded panel shapes per phase, and phases.
+
     Attributes:
         num_variables: ``n``.
-        num_supernodes, height: supernodes and batched steps (tree height + 1).
+        num_supernodes, height: supernodes and tree levels.
+        num_steps: steps of the compiled schedule (buckets, or scan steps).
         nnz: stored entries of ``L``; flops: flops of one factorisation.
         leaf_size: variables per dissection leaf.
     """
@@ -386,9 +531,11 @@ class SparseCholesky(AbstractLinearSolver):
     maps: tuple            # per group (k, D, D) int32: buffer index of each J^T J entry
     gcols: tuple           # per group (k, D) int32: flat variable columns
     diag_index: jax.Array  # (n,) buffer index of each variable's diagonal
-    buckets: tuple         # _Bucket, in schedule order (by level)
+    num_steps: int = eqx.field(static=True)
+    phases: tuple          # _Phase: scans over the schedule, in order
 
-    def __init__(self, problem, *, leaf_size: int = 8, merge_slack: float = 2e5):
+    def __init__(self, problem, *, leaf_size: int = 8, merge_slack: float = 2e5,
+                 schedule: str = "scan", max_classes: int = 4, max_phases: int = 3):
         st, gcols = sparse_structure(problem, leaf_size)
         n = problem.num_variables
         S = len(st.cols)
@@ -441,14 +588,34 @@ class SparseCholesky(AbstractLinearSolver):
         for lev in np.unique(st.level):
             at = np.nonzero(st.level == lev)[0]
             for ss in _group_level(at, c, r, merge_slack):
-                C, R = _bucket(int(c[ss].max())), _bucket(int(r[ss].max()))
-                nb = ss.size
-                gidx = np.full((nb, C + R, C), ZERO, np.int64)
-                uidx = np.full((nb, R, R), TRASH, np.int64)
-                colv = np.full((nb, C), n, np.int64)
-                rowv = np.full((nb, R), n, np.int64)
-                pad = np.ones((nb, C))
-                for q, s in enumerate(ss):
+                buckets.append((int(lev), ss, _bucket(int(c[ss].max())), _bucket(int(r[ss].max()))))
+        # a few padded panel shapes (classes), each compiled once and run in a scan: a handful
+        # of kernels to compile instead of ~10 per bucket; a phase is a range of levels
+        if schedule == "scan":
+            plan = _phase_plan(buckets, r, max_classes, max_phases)
+        elif schedule == "unrolled":     # one phase (a scan of one step, inlined) per bucket
+            plan = [({0: ss.size}, [(0, ss)], max(1, int(np.sum(r[ss] * (r[ss] + 1) // 2))), 0, [(C, R)])
+                    for _, ss, C, R in buckets]
+        else:
+            raise ValueError(f"SparseCholesky: schedule must be 'scan' or 'unrolled', got {schedule!r}")
+        phases = []
+        for NB, steps, U, W, shapes in plan:
+            ks = sorted(NB)
+            tabs = {k: dict(gidx=[], colv=[], rowv=[], pad=[]) for k in ks}
+            V = max(NB[k] * sum(shapes[k]) for k in ks)
+            T = len(steps)
+            cls, slot = np.zeros(T, np.int64), np.zeros(T, np.int64)
+            usel, utgt = np.zeros((T, U), np.int64), np.full((T, U), TRASH, np.int64)   # pads: trash, sorted
+            vidx = np.full((T, V), n, np.int64)
+            for j, (k, part) in enumerate(steps):
+                C, R = shapes[k]
+                nbk = NB[k]
+                gidx = np.full((nbk, C + R, C), ZERO, np.int64)
+                uidx = np.full((nbk, R, R), TRASH, np.int64)
+                colv = np.full((nbk, C), n, np.int64)
+                rowv = np.full((nbk, R), n, np.int64)
+                pad = np.ones((nbk, C))
+                for q, s in enumerate(part):
                     cs, rs = c[s], r[s]
                     blk = off[s] + np.arange((cs + rs) * cs).reshape(cs + rs, cs)
                     gidx[q, :cs, :cs] = blk[:cs]
@@ -464,9 +631,18 @@ class SparseCholesky(AbstractLinearSolver):
                 uflat = uidx.reshape(-1)
                 keep = np.nonzero(uflat != TRASH)[0]
                 keep = keep[np.argsort(uflat[keep], kind="stable")]
-                buckets.append(_Bucket(*(jax.device_put(x.astype(np.int32))
-                                         for x in (gidx, keep, uflat[keep], colv, rowv)),
-                                       jax.device_put(pad)))
+                usel[j, :keep.size], utgt[j, :keep.size] = keep, uflat[keep]
+                w = np.concatenate([colv, rowv], 1).reshape(-1)
+                vidx[j, :w.size] = w
+                t = tabs[k]
+                cls[j], slot[j] = ks.index(k), len(t["gidx"])
+                for f, x in (("gidx", gidx), ("colv", colv), ("rowv", rowv), ("pad", pad)):
+                    t[f].append(x)
+            classes = tuple(_Class(*(jax.device_put(np.stack(tabs[k][f]).astype(np.int32))
+                                     for f in ("gidx", "colv", "rowv")),
+                                   jax.device_put(np.stack(tabs[k]["pad"]))) for k in ks)
+            ints = (cls, slot, usel, utgt, vidx)
+            phases.append(_Phase(classes, _Steps(*(jax.device_put(x.astype(np.int32)) for x in ints))))
         self.num_variables = n
         self.group_sizes = tuple(sizes)
         self.num_supernodes = S
@@ -476,7 +652,8 @@ class SparseCholesky(AbstractLinearSolver):
         self.buf_size = TRASH + 1
         self.maps, self.gcols = tuple(maps), tuple(gc)
         self.diag_index = jax.device_put(diag.astype(np.int32))
-        self.buckets = tuple(buckets)
+        self.num_steps = sum(int(p.steps.cls.size) for p in phases)
+        self.phases = tuple(phases)
 
     # -- checks and assembly -------------------------------------------------------------
 
@@ -494,39 +671,100 @@ class SparseCholesky(AbstractLinearSolver):
 
     # -- numeric factorisation and solves ------------------------------------------------
 
+    @staticmethod
+    def _width(phase):
+        return max(int(np.prod(cl.gidx.shape[1:])) for cl in phase.classes)
+
     def _factor(self, buf):
-        """Supernodal Cholesky of the panel buffer: per bucket ``(L11, L21)``."""
-        out = []
-        for b in self.buckets:
-            C = b.gidx.shape[-1]
-            P = buf[b.gidx]
-            A11 = P[:, :C, :]
-            eye = jnp.eye(C, dtype=buf.dtype)[None]
-            A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - eye) + b.pad[:, :, None] * eye
-            L11 = jnp.linalg.cholesky(A11)
-            L21 = None
-            if b.gidx.shape[1] > C:
-                L21 = jax.lax.linalg.triangular_solve(L11, P[:, C:, :], left_side=False, lower=True,
-                                                      transpose_a=True)
-                U = jnp.einsum("qik,qjk->qij", L21, L21).reshape(-1)
-                buf = buf.at[b.utgt].add(-U[b.usel], indices_are_sorted=True)
-            out.append((L11, L21))
-        return tuple(out)
+        """Supernodal Cholesky of the panel buffer: ``(L, log det)``.
+
+        ``L``: per phase ``(steps, width)``, each step's padded panels ``[L11; L21]``, flat. Per
+        phase one ``lax.scan`` over its steps; each step ``lax.switch``es to its class, which
+        gathers its ``NB`` panels, factors ``cholesky(A11)``, ``L21 = A21 L11^-T`` and returns
+        the kept entries of ``-L21 L21^T``; the scan scatter-adds them into the ancestors.
+        """
+        def branch(cl, W):
+            def f(buf, s, usel):
+                gi = cl.gidx[s]
+                C = gi.shape[-1]
+                P = buf[gi]
+                eye = jnp.eye(C, dtype=buf.dtype)[None]
+                A11 = P[:, :C, :]
+                A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - eye) + cl.pad[s][:, :, None] * eye
+                L11 = jnp.linalg.cholesky(A11)
+                ld = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L11, axis1=1, axis2=2)))
+                if gi.shape[1] > C:
+                    L21 = jax.lax.linalg.triangular_solve(L11, P[:, C:, :], left_side=False, lower=True,
+                                                          transpose_a=True)
+                    upd = jnp.einsum("qik,qjk->qij", L21, L21).reshape(-1)[usel]
+                    L = jnp.concatenate([L11, L21], 1).reshape(-1)
+                else:
+                    upd = jnp.zeros(usel.shape, buf.dtype)
+                    L = L11.reshape(-1)
+                return jnp.pad(L, (0, W - L.size)), upd, ld
+            return f
+
+        out, ld = [], jnp.zeros((), buf.dtype)
+        for ph in self.phases:
+            branches = [branch(cl, self._width(ph)) for cl in ph.classes]
+
+            def body(carry, x, branches=branches):
+                buf, ld = carry
+                k, s, usel, utgt = x
+                L, upd, d = jax.lax.switch(k, branches, buf, s, usel)
+                return (buf.at[utgt].add(-upd, indices_are_sorted=True), ld + d), L
+
+            st = ph.steps
+            (buf, ld), L = jax.lax.scan(body, (buf, ld), (st.cls, st.slot, st.usel, st.utgt))
+            out.append(L)
+        return tuple(out), ld
 
     def _solve_factored(self, Ls, R):
-        """``H^-1 R`` for ``R`` ``(n, m)`` from the factor ``Ls``."""
+        """``H^-1 R`` for ``R`` ``(n, m)`` from the factor ``Ls`` of :meth:`_factor`."""
+
+        def panels(cl, Lt):
+            NB, CR, C = cl.gidx.shape[1:]
+            P = Lt[:NB * CR * C].reshape(NB, CR, C)
+            return P[:, :C, :], P[:, C:, :], NB * CR
+
+        def fwd(cl, V):
+            def f(y, s, Lt):
+                L11, L21, w = panels(cl, Lt)
+                yc = y[cl.colv[s]]
+                Z = jax.lax.linalg.triangular_solve(L11, yc, left_side=True, lower=True)
+                d = [Z - yc]
+                if L21.shape[1]:
+                    d.append(-jnp.einsum("qik,qkm->qim", L21, Z))
+                d = jnp.concatenate(d, 1).reshape(w, -1)
+                return jnp.pad(d, ((0, V - w), (0, 0)))
+            return f
+
+        def bwd(cl, V):
+            def f(y, s, Lt):
+                L11, L21, w = panels(cl, Lt)
+                yc = y[cl.colv[s]]
+                Z = yc
+                if L21.shape[1]:
+                    Z = Z - jnp.einsum("qik,qim->qkm", L21, y[cl.rowv[s]])
+                X = jax.lax.linalg.triangular_solve(L11, Z, left_side=True, lower=True, transpose_a=True)
+                d = jnp.concatenate([X - yc, jnp.zeros(L21.shape[:2] + yc.shape[2:], yc.dtype)], 1)
+                return jnp.pad(d.reshape(w, -1), ((0, V - w), (0, 0)))
+            return f
+
+        def run(y, ph, L, make, reverse):
+            st = ph.steps
+            branches = [make(cl, st.vidx.shape[1]) for cl in ph.classes]
+
+            def body(y, x):
+                k, s, vi, Lt = x
+                return y.at[vi].add(jax.lax.switch(k, branches, y, s, Lt)), None
+            return jax.lax.scan(body, y, (st.cls, st.slot, st.vidx, L), reverse=reverse)[0]
+
         y = jnp.concatenate([R, jnp.zeros((1, R.shape[1]), R.dtype)], 0)
-        for b, (L11, L21) in zip(self.buckets, Ls):
-            Z = jax.lax.linalg.triangular_solve(L11, y[b.colv], left_side=True, lower=True)
-            y = y.at[b.colv].set(Z)
-            if L21 is not None:
-                y = y.at[b.rowv].add(-jnp.einsum("qik,qkm->qim", L21, Z))
-        for b, (L11, L21) in reversed(list(zip(self.buckets, Ls))):
-            Z = y[b.colv]
-            if L21 is not None:
-                Z = Z - jnp.einsum("qik,qim->qkm", L21, y[b.rowv])
-            X = jax.lax.linalg.triangular_solve(L11, Z, left_side=True, lower=True, transpose_a=True)
-            y = y.at[b.colv].set(X)
+        for ph, L in zip(self.phases, Ls):
+            y = run(y, ph, L, fwd, False)
+        for ph, L in reversed(list(zip(self.phases, Ls))):
+            y = run(y, ph, L, bwd, True)
         return y[:-1]
 
     def _damped(self, system, damping):
@@ -535,19 +773,19 @@ class SparseCholesky(AbstractLinearSolver):
 
     def solve(self, problem, system: SparseSystem, damping):
         free = problem.free_mask()
-        Ls = self._factor(self._damped(system, damping))
-        return -self._solve_factored(Ls, system.g[:, None])[:, 0] * free
+        L, _ = self._factor(self._damped(system, damping))
+        return -self._solve_factored(L, system.g[:, None])[:, 0] * free
 
     def solve_rhs(self, problem, system: SparseSystem, rhs):
         free = problem.free_mask()
-        Ls = self._factor(system.buf)
-        return self._solve_factored(Ls, (rhs * free)[:, None])[:, 0] * free
+        L, _ = self._factor(system.buf)
+        return self._solve_factored(L, (rhs * free)[:, None])[:, 0] * free
 
     def covariance_columns(self, problem, system: SparseSystem, cols):
         n, k = self.num_variables, cols.shape[0]
         free = problem.free_mask()
         E = jnp.zeros((n, k), free.dtype).at[cols, jnp.arange(k)].set(1.0)
-        X = self._solve_factored(self._factor(system.buf), E * free[:, None])
+        X = self._solve_factored(self._factor(system.buf)[0], E * free[:, None])
         return X * free[:, None] * free[cols][None, :]
 
     def covariance_blocks(self, problem, system: SparseSystem, blocks):
@@ -563,5 +801,4 @@ class SparseCholesky(AbstractLinearSolver):
 
     def logdet(self, problem, system: SparseSystem):
         """``log det H`` (fixed variables contribute 0); reverse-differentiable."""
-        Ls = self._factor(system.buf)
-        return 2.0 * sum(jnp.sum(jnp.log(jnp.diagonal(L11, axis1=1, axis2=2))) for L11, _ in Ls)
+        return self._factor(system.buf)[1]

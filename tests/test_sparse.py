@@ -211,8 +211,9 @@ def test_auto_picks_non_dense_above_a_size_threshold():
 
 def test_unrolled_schedule_matches_scan_and_dense(loop):
     """The two compiled forms of one factorisation: ``"unrolled"`` (one kernel set per bucket)
-    and the default ``"scan"`` (padded classes in ``lax.scan``) give the dense step and logdet."""
-    p, v, scan = loop
+    and ``"scan"`` (padded classes in ``lax.scan``) give the dense step and logdet."""
+    p, v, _ = loop
+    scan = SparseCholesky(p, leaf_size=4, schedule="scan")
     unrolled = SparseCholesky(p, leaf_size=4, schedule="unrolled")
     assert unrolled.num_steps == len(unrolled.phases) and len(scan.phases) <= 3
     assert scan.num_steps >= 1 and all(len(ph.classes) <= 4 for ph in scan.phases)
@@ -228,5 +229,16 @@ def test_unrolled_schedule_matches_scan_and_dense(loop):
         step, ld = go(ls)
         _close(step, ref[0])
         assert abs(float(ld) - float(ref[1])) <= 1e-10 * abs(float(ref[1]))
+
+    # reverse mode through the scan and switch, and vmap over two stacked trials
+    def logdet_of(ls, vals):
+        return ls.logdet(p, ls.build(p, linearize(p, vals)))
+    g_scan = eqx.filter_jit(jax.grad(lambda x: logdet_of(scan, x)))(v)
+    g_ref = jax.grad(lambda x: logdet_spd(DENSE.build(p, linearize(p, x)).H))(v)
+    jax.tree.map(lambda a, b: _close(a, b, 1e-8) if np.size(b) else None, g_scan, g_ref)
+    v2 = jax.tree.map(lambda x: jnp.stack([x, x * 1.01]), v)
+    lds = eqx.filter_jit(jax.vmap(lambda x: logdet_of(scan, x)))(v2)
+    ld2 = logdet_spd(DENSE.build(p, linearize(p, jax.tree.map(lambda x: x[1], v2))).H)
+    assert abs(float(lds[1]) - float(ld2)) <= 1e-10 * abs(float(ld2))
     with pytest.raises(ValueError, match="schedule"):
         SparseCholesky(p, schedule="loop")

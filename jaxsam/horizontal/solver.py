@@ -196,8 +196,9 @@ def _exact_system(problem, values) -> DenseSystem:
 def damped_loop(problem: Problem, values: Values, solver):
     """The damped Gauss-Newton / LM / Newton iteration (jit-safe, ``lax.while_loop``).
 
-    Returns ``(Solution, system)``: ``system`` is the last linear system built (at the
-    final values unless the loop stopped on convergence, where it is one step before).
+    Returns ``(Solution, system)``: ``system`` is the last linear system built, at the values
+    of the last iteration's start (one taken step before the final values, or zeros when
+    ``max_iters`` is 0).
     """
     damped = isinstance(solver, LevenbergMarquardt)
     exact = damped and solver.hessian == "exact"
@@ -210,14 +211,18 @@ def damped_loop(problem: Problem, values: Values, solver):
 
     nielsen = damped and solver.damping_update == "nielsen"
     lam0 = jnp.asarray(solver.initial_lambda if damped else 0.0)
-    init = (values, c0, build(values), lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(False),
-            jnp.asarray(MAX_ITERS))
+    # the system is built at the top of an iteration when the values moved (one instance of
+    # linearize + build in the compiled loop, not two: ~1-2 s less compile on large files)
+    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(build, values))
+    init = (values, c0, blank, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(False),
+            jnp.asarray(MAX_ITERS), jnp.asarray(True))
 
     def cond(c):
         return (c[5] < solver.max_iters) & (~c[6])
 
     def body(c):
-        v, f, system, lam, nu, it, _, _ = c
+        v, f, system, lam, nu, it, _, _, stale = c
+        system = jax.lax.cond(stale, build, lambda _: system, v)
         delta = ls.solve(problem, system, lam)
         if nielsen:      # predicted chi2 decrease of the damped step (before system changes)
             g, diag = ls.gradient_and_diagonal(system)
@@ -236,7 +241,6 @@ def damped_loop(problem: Problem, values: Values, solver):
         conv = accept & small
         v_next = jax.tree.map(lambda a, b: jnp.where(accept, a, b), v_new, v)
         f_next = jnp.where(accept, f_new, f)
-        system_next = jax.lax.cond(accept & ~conv, build, lambda _: system, v_next)
         nu_next = nu
         if nielsen:
             rho = decrease / jnp.maximum(pred, jnp.finfo(f.dtype).tiny)
@@ -258,9 +262,9 @@ def damped_loop(problem: Problem, values: Values, solver):
             exhausted = ~finite
         done = conv | exhausted
         status = jnp.where(conv, CONVERGED, jnp.where(exhausted, FAILED, MAX_ITERS))
-        return (v_next, f_next, system_next, lam_next, nu_next, it + 1, done, status)
+        return (v_next, f_next, system, lam_next, nu_next, it + 1, done, status, accept)
 
-    v, f, system, lam, _, it, _, status = jax.lax.while_loop(cond, body, init)
+    v, f, system, lam, _, it, _, status, _ = jax.lax.while_loop(cond, body, init)
     status = jnp.where(jnp.isfinite(f), status, FAILED)
     return Solution(v, f, c0, it, status, lam), system
 

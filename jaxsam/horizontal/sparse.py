@@ -20,7 +20,7 @@ variables. :class:`SparseCholesky` factors ``P H P^T = L L^T`` in pure JAX:
   ``cholesky(A11)``, ``L21 = A21 L11^-T``, and scatter-add ``-L21 L21^T`` into the
   ancestors' panels (static index maps). The forward and backward triangular solves run
   the same schedule.
-- **Compiled form** (``schedule``): ``"unrolled"`` emits every bucket as its own kernels
+- **Compiled form** (``schedule``; ``"auto"`` unrolls small trees): ``"unrolled"`` emits every bucket as its own kernels
   (about ten each: the fastest step, but XLA compiles ~0.9 s per bucket, 27-66 s for Intel
   and M3500). ``"scan"`` (default) pads the buckets to a few panel classes and runs them as
   ``lax.scan`` steps that ``lax.switch`` to their class: one set of kernels per class and
@@ -389,6 +389,9 @@ class _Phase(eqx.Module):
 #: fixed overhead; per padded panel entry gathered and factored; per entry of the step's row of
 #: ``L`` (the phase's width W: written, then read by both solves); per update entry scattered (U).
 _STEP_NS, _PANEL_NS, _W_NS, _U_NS, _FLOP_NS = 5000.0, 6.0, 4.0, 10.0, 0.2
+#: ``schedule="auto"`` unrolls up to this many buckets (about 10 s of compile), else scans.
+UNROLL_MAX = 12
+
 #: A class's weight against compile time (ns of run time per factorisation it must save).
 _CLASS_NS = 2e5
 
@@ -508,8 +511,9 @@ class SparseCholesky(AbstractLinearSolver):
         problem: the structure to analyse.
         leaf_size: variables per dissection leaf.
         merge_slack: bucket merging within a level (flop-equivalents of one batched step).
-        schedule: ``"scan"`` (short compile, default) or ``"unrolled"`` (fast step, long
-            compile: for many solves of one structure); see the module docstring.
+        schedule: ``"scan"`` (short compile) or ``"unrolled"`` (fast step, compile growing
+            with the bucket count: for many solves of one structure); ``"auto"`` (default)
+            unrolls up to :data:`UNROLL_MAX` buckets. See the module docstring.
         max_classes, max_phases: ``"scan"``: padded panel shapes per phase, and phases.
 
     Attributes:
@@ -535,7 +539,7 @@ class SparseCholesky(AbstractLinearSolver):
     phases: tuple          # _Phase: scans over the schedule, in order
 
     def __init__(self, problem, *, leaf_size: int = 8, merge_slack: float = 2e5,
-                 schedule: str = "scan", max_classes: int = 4, max_phases: int = 3):
+                 schedule: str = "auto", max_classes: int = 4, max_phases: int = 3):
         st, gcols = sparse_structure(problem, leaf_size)
         n = problem.num_variables
         S = len(st.cols)
@@ -591,13 +595,15 @@ class SparseCholesky(AbstractLinearSolver):
                 buckets.append((int(lev), ss, _bucket(int(c[ss].max())), _bucket(int(r[ss].max()))))
         # a few padded panel shapes (classes), each compiled once and run in a scan: a handful
         # of kernels to compile instead of ~10 per bucket; a phase is a range of levels
+        if schedule == "auto":      # unrolled while its compile is short (~0.7 s per bucket)
+            schedule = "unrolled" if len(buckets) <= UNROLL_MAX else "scan"
         if schedule == "scan":
             plan = _phase_plan(buckets, r, max_classes, max_phases)
         elif schedule == "unrolled":     # one phase (a scan of one step, inlined) per bucket
             plan = [({0: ss.size}, [(0, ss)], max(1, int(np.sum(r[ss] * (r[ss] + 1) // 2))), 0, [(C, R)])
                     for _, ss, C, R in buckets]
         else:
-            raise ValueError(f"SparseCholesky: schedule must be 'scan' or 'unrolled', got {schedule!r}")
+            raise ValueError(f"SparseCholesky: schedule must be 'auto', 'scan' or 'unrolled', got {schedule!r}")
         phases = []
         for NB, steps, U, W, shapes in plan:
             ks = sorted(NB)

@@ -11,10 +11,13 @@ CLI reports in its JSON.
 
 from __future__ import annotations
 
+import hashlib
 import os
+import pickle
+import re
 from pathlib import Path
 
-__all__ = ["cache_dir", "enable_compilation_cache", "compile_events"]
+__all__ = ["cache_dir", "enable_compilation_cache", "compile_events", "compile_traced"]
 
 _COUNTS = {"compiles": 0, "cache_hits": 0, "cache_misses": 0}
 _LISTENING = False
@@ -77,3 +80,102 @@ def compile_events() -> dict:
     (backend compiles include loads from the cache on some JAX versions: compare hits)."""
     _listen()
     return dict(_COUNTS)
+
+
+# --- traced programs (jax.export), so a cached rerun skips tracing too ---------------------
+
+_FUNC = re.compile(r"<function ([\w.<>]+) at (0x[0-9a-f]+)>")
+_CLASS = re.compile(r"<class '([\w.]+)'>")
+
+
+def _source_fingerprint() -> str:
+    """Size and mtime of every source file of the package (a stale trace never survives an edit)."""
+    root = Path(__file__).parent
+    h = hashlib.sha256()
+    for f in sorted(root.rglob("*.py")):
+        st = f.stat()
+        h.update(f"{f.relative_to(root)}:{st.st_size}:{st.st_mtime_ns};".encode())
+    return h.hexdigest()
+
+
+def _structure_key(fn, args):
+    """Text key of ``fn(*args)``'s traced program: the static structure with every function and
+    class named by module (``None`` when one is not jaxsam's: user code may change unseen)."""
+    import equinox as eqx
+    import jax
+
+    dyn, static = eqx.partition(args, eqx.is_array)
+    text = repr(jax.tree.structure(dyn)) + repr(jax.tree.leaves(static))
+    names = {}                            # the factor kinds' residuals (static fields)
+    for g in getattr(args[0], "groups", ()):
+        f = getattr(getattr(g, "spec", None), "fn", None)
+        if callable(f) and hasattr(f, "__qualname__"):
+            names[hex(id(f))] = f"{f.__module__}.{f.__qualname__}"
+    for m in _FUNC.finditer(text):
+        if m.group(2) not in names:
+            return None
+    text = _FUNC.sub(lambda m: f"<function {names[m.group(2)]}>", text)
+    if any(not c.startswith("jaxsam.") for c in _CLASS.findall(text)) or " at 0x" in text or \
+            any(not n.startswith("jaxsam.") for n in names.values()):
+        return None
+    base = getattr(fn, "__wrapped__", fn)
+    name = f"{getattr(base, '__module__', '')}.{getattr(base, '__qualname__', '')}"
+    if not name.startswith("jaxsam.") or name.endswith("."):
+        return None
+    shapes = [(tuple(x.shape), str(x.dtype)) for x in jax.tree.leaves(dyn)]
+    return "|".join([name, text, repr(shapes), jax.__version__,
+                     str(jax.config.jax_enable_x64), _source_fingerprint()])
+
+
+def compile_traced(fn, args):
+    """``fn(*args)`` (``fn`` not jitted) compiled ahead of time, through a cache of its traced
+    program (``jax.export``, under :func:`cache_dir` ``/export``), so a cached rerun of the same
+    structure neither traces nor compiles (XLA's cache holds the executable).
+
+    Returns a callable taking arguments of the same structure as ``args`` (arrays may differ).
+    The trace is only cached when every function and class in ``args``' static structure is
+    jaxsam's and the package sources are unchanged; otherwise (or on any cache error) this is
+    ``eqx.filter_jit(fn).lower(*args).compile()``.
+    """
+    import equinox as eqx
+    import jax
+
+    folder = cache_dir()
+    key = _structure_key(fn, args) if folder is not None else None
+    if key is None:
+        return eqx.filter_jit(fn).lower(*args).compile()
+    dyn, static = eqx.partition(args, eqx.is_array)
+    leaves, tdef = jax.tree.flatten(dyn)
+    path = folder / "export" / (hashlib.sha256(key.encode()).hexdigest() + ".jaxexport")
+    exp = out_tree = None
+    try:
+        if path.exists():
+            exp_bytes, out_tree = pickle.loads(path.read_bytes())
+            exp = jax.export.deserialize(exp_bytes)
+    except Exception:                     # a corrupt or incompatible entry: trace again
+        exp = None
+    if exp is None:
+        box = {}
+
+        def flat(*lv):
+            out = fn(*eqx.combine(jax.tree.unflatten(tdef, lv), static))
+            o_leaves, box["tree"] = jax.tree.flatten(out)
+            return o_leaves
+
+        exp = jax.export.export(jax.jit(flat))(*leaves)
+        out_tree = box["tree"]
+        try:
+            from .io.atomic import atomic_write
+            path.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write(path, pickle.dumps((exp.serialize(), out_tree)))
+        except Exception:
+            pass                          # not cached: not an error
+    compiled = jax.jit(exp.call).lower(*leaves).compile()
+
+    def call(*a):
+        d, _ = eqx.partition(a, eqx.is_array)
+        lv, td = jax.tree.flatten(d)
+        if td != tdef:
+            raise ValueError("compile_traced: called with arguments of another structure")
+        return jax.tree.unflatten(out_tree, compiled(*lv))
+    return call

@@ -38,3 +38,64 @@ def test_cache_can_be_disabled(tmp_path):
     env = dict(os.environ, JAXSAM_CACHE_DIR="off")
     r = _run(env)
     assert r["cache_hits"] == 0 and r["cache_misses"] == 0
+
+
+def _chain_problem():
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxsam.horizontal as hz
+    i = np.arange(5)
+    z = np.tile([[1.0, 0.0, 0.3]], (5, 1))
+    p = hz.make_problem(6, 0, [hz.between_factors(i, i + 1, z)], fixed_poses=[0])
+    return p, hz.Values(jnp.zeros((6, 3)), jnp.zeros((0, 2)))
+
+
+def test_traced_program_is_reused_without_tracing(tmp_path, monkeypatch):
+    """compile_traced: the second compile of one structure loads the exported trace (the
+    function is not traced again) and gives the same solution as a direct solve."""
+    import jax
+
+    import jaxsam.horizontal as hz
+    from jaxsam.cache import compile_traced
+    monkeypatch.setenv("JAXSAM_CACHE_DIR", str(tmp_path))
+    p, v = _chain_problem()
+    solver = hz.LevenbergMarquardt(linear_solver=hz.DenseCholesky())
+    traced = []
+
+    def run(problem, values, s):
+        traced.append(1)
+        return hz.solve(problem, values, s)
+    run.__module__ = "jaxsam.tests_probe"          # counted as the package's own code
+    first = compile_traced(run, (p, v, solver))(p, v, solver)
+    assert len(traced) == 1 and len(list((tmp_path / "export").iterdir())) == 1
+    again = compile_traced(run, (p, v, solver))
+    assert len(traced) == 1                        # loaded, not traced
+    v2 = hz.Values(v.poses + 0.01, v.points)       # other arrays, same structure
+    ref = hz.solve(p, v2, solver)
+    out = again(p, v2, solver)
+    np_close = lambda a, b: float(jax.numpy.max(jax.numpy.abs(a - b)))  # noqa: E731
+    assert np_close(out.values.poses, ref.values.poses) <= 1e-12
+    assert abs(float(first.cost) - float(ref.cost)) <= 1e-9 * max(1.0, float(ref.cost))
+
+
+def test_user_code_is_not_cached(tmp_path, monkeypatch):
+    """A user's factor (a residual outside the package) may change without the cache seeing
+    it: its trace is not kept."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    import jaxsam.horizontal as hz
+    from jaxsam.cache import compile_traced
+    monkeypatch.setenv("JAXSAM_CACHE_DIR", str(tmp_path))
+
+    @hz.factor(hz.Pose2, dim=3, name="test_cache_prior")
+    def my_prior(x, z):
+        return x - z
+
+    p = hz.make_problem(2, 0, [my_prior(np.arange(2), measurement=np.zeros((2, 3)), sigmas=[1.0, 1.0, 1.0])])
+    v = hz.Values(jnp.ones((2, 3)), jnp.zeros((0, 2)))
+    solver = hz.LevenbergMarquardt(linear_solver=hz.DenseCholesky())
+    sol = compile_traced(hz.solve, (p, v, solver))(p, v, solver)
+    assert float(sol.cost) <= 1e-20
+    assert not (tmp_path / "export").exists()

@@ -174,13 +174,16 @@ def traced_damping(solver):
     return dataclasses.replace(solver, initial_lambda=jax.numpy.asarray(float(solver.initial_lambda)))
 
 
-def compile_warm(jitted, problem, values, solver):
-    """``jitted(problem, values, solver)`` compiled ahead of time and run once by
+def compile_warm(fn, problem, values, solver):
+    """``fn(problem, values, solver)`` (not jitted) compiled ahead of time through
+    :func:`jaxsam.cache.compile_traced` (a cached rerun skips tracing) and run once by
     :func:`warm_up`: ``(compiled, solver, seconds)``, the solver through
     :func:`traced_damping` (call ``compiled`` with it, or with another solver so converted)."""
+    from ..cache import compile_traced
+
     t0 = time.perf_counter()
     solver = traced_damping(solver)
-    compiled = jitted.lower(problem, values, solver).compile()
+    compiled = compile_traced(fn, (problem, values, solver))
     warm_up(lambda s: compiled(problem, values, s), solver)
     return compiled, solver, time.perf_counter() - t0
 
@@ -210,7 +213,7 @@ def solve_chunked(problem, values, solver, chunk_iters: int = 10, progress=None)
         raise ValueError(f"--chunk-iters must be >= 1, got {chunk_iters}")
     chunk = dataclasses.replace(solver, max_iters=min(int(chunk_iters), solver.max_iters))
     compiled, chunk, compile_s = run_interruptibly(
-        lambda: compile_warm(eqx.filter_jit(solve), problem, values, chunk))
+        lambda: compile_warm(solve, problem, values, chunk))
     if progress is not None:
         progress("compiled", 0, float("nan"), compile_s)
     t0 = time.perf_counter()
@@ -273,7 +276,7 @@ def solve_graphs(graphs, solver):
                     jax.numpy.stack([g.values.points for g in graphs]))
     import equinox as eqx
 
-    compiled, solver, compile_s = compile_warm(eqx.filter_jit(solve_batch), stacked, values, solver)
+    compiled, solver, compile_s = compile_warm(solve_batch, stacked, values, solver)
     t0 = time.perf_counter()
     sol = jax.block_until_ready(compiled(stacked, values, solver))
     return sol, compile_s, time.perf_counter() - t0

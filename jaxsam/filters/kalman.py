@@ -35,6 +35,10 @@ class Conditioned(NamedTuple):
         nis: ``()`` normalised innovation squared ``nu^T S^-1 nu``.
         logdet: ``()`` ``log det S``.
         gain: ``(n, q)`` the gain ``K`` used.
+        chol: ``(q, q)`` lower Cholesky factor ``L`` of (the symmetrised) ``S``. Its leading
+            ``k x k`` block is the factor of ``S``'s leading block, so the innovation density
+            of the first ``k`` rows alone costs one triangular solve
+            (``jaxsam.vertical``'s sensor-row NLL).
     """
 
     mean: Float[Array, "n"]
@@ -42,6 +46,7 @@ class Conditioned(NamedTuple):
     nis: Float[Array, ""]
     logdet: Float[Array, ""]
     gain: Float[Array, "n q"]
+    chol: Float[Array, "q q"] | None = None
 
 
 def condition(mean: Float[Array, "n"], cov: Float[Array, "n n"], PHt: Float[Array, "n q"],
@@ -70,7 +75,7 @@ def condition(mean: Float[Array, "n"], cov: Float[Array, "n n"], PHt: Float[Arra
         P = IKH @ cov @ IKH.T + K @ R @ K.T
     nis = innovation @ jax.scipy.linalg.cho_solve(c, innovation)
     logdet = 2.0 * jnp.sum(jnp.log(jnp.diag(c[0])))
-    return Conditioned(m, 0.5 * (P + P.T), nis, logdet, K)
+    return Conditioned(m, 0.5 * (P + P.T), nis, logdet, K, c[0])
 
 
 def kalman_predict(mean, cov, F, Q, new_mean=None):

@@ -379,3 +379,55 @@ def test_rough_terrain_regression_six_drives():
     assert np.rad2deg(np.max(np.abs(err[kept]))) < 1.5           # 1.37
     assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.9          # 0.82 (0.72 before, was 1.22)
     assert np.rad2deg(np.max(np.abs(err))) < 2.3                 # 2.12 (1.63 before, was 2.90)
+
+
+#: the flat run's NLLs from the two-factorisation implementation at 0c02cda
+NLL_SENSORS_FLAT_0C02CDA = -6611.819729530647
+NLL_FLAT_0C02CDA = -7043.407889158692
+
+
+def test_vertical_sensor_row_nll_is_the_marginal_of_the_leading_rows():
+    """``kalman.condition`` returns the Cholesky factor of S; its leading block factors S's
+    leading block, which is how the vertical filter's sensor-row NLL (the marginal density of
+    the leading laser / IMU / gyro rows) is computed without a second factorisation (issue
+    15, fourth pass). Reference: the Gaussian log-density of the leading rows, by a dense
+    solve and slogdet."""
+    from jaxsam.filters.kalman import condition
+    rng = np.random.default_rng(0)
+    n, q, k = 7, 9, 6
+    A = rng.normal(size=(n, n))
+    P = A @ A.T + 0.1 * np.eye(n)
+    H = rng.normal(size=(q, n))
+    B = rng.normal(size=(q, q))
+    R = 0.1 * (B @ B.T) + 0.05 * np.eye(q)
+    nu = rng.normal(size=q)
+    S = H @ P @ H.T + R
+    up = condition(jnp.zeros(n), jnp.asarray(P), jnp.asarray(P @ H.T), jnp.asarray(S),
+                   jnp.asarray(nu), H=jnp.asarray(H), R=jnp.asarray(R))
+    L = np.asarray(up.chol)
+    np.testing.assert_allclose(L @ L.T, S, rtol=1e-10, atol=1e-10)
+    w = np.linalg.solve(L[:k, :k], nu[:k])
+    nll_k = 0.5 * (w @ w + 2 * np.sum(np.log(np.diag(L[:k, :k]))) + k * np.log(2 * np.pi))
+    Sk = S[:k, :k]
+    ref = 0.5 * (nu[:k] @ np.linalg.solve(Sk, nu[:k]) + np.linalg.slogdet(Sk)[1]
+                 + k * np.log(2 * np.pi))
+    assert nll_k == pytest.approx(ref, rel=1e-12)
+
+
+def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
+    """The step's NEES is ``e^T P^-1 e`` (now by a Cholesky factor, was ``eigh``): equal to a
+    dense solve on the returned covariances; and the sensor-row NLL of the flat run equals
+    the value of the two-factorisation implementation (0c02cda): the fourth pass made both
+    faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number."""
+    truth, inputs = setup["runs"]["flat"]
+    xt = SV.truth_states(truth)
+    vehicle, prior = setup["vehicle"], setup["prior"]
+    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True)
+    out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
+                                                 truth=t))(inputs, xt)
+    e = np.asarray(out.mean - xt)
+    P = np.asarray(out.cov)
+    ref = np.einsum("ti,ti->t", e, np.linalg.solve(P, e[..., None])[..., 0])
+    np.testing.assert_allclose(np.asarray(out.nees), ref, rtol=1e-7)
+    assert float(out.nll_sensors) == pytest.approx(NLL_SENSORS_FLAT_0C02CDA, rel=1e-9)
+    assert float(out.nll) == pytest.approx(NLL_FLAT_0C02CDA, rel=1e-9)

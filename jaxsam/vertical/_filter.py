@@ -735,18 +735,27 @@ def _store(state: FilterState, write: Array, k, vehicle: Vehicle, cfg: FilterCon
 
 def _nees(x, P, truth):
     """``e^T P^-1 e`` through the Cholesky factor of the correlation matrix
-    ``D^-1 P D^-1`` (``D = sqrt(diag P)``; 1e-12 added to its unit diagonal). This was an
-    eigen-decomposition (``eigh``, eigenvalues floored at 1e-14 of the largest), which took
-    40% of the filter's time on one core (200 runs x 15 s: 1.85 s against 1.15 s with the
-    Cholesky factor) for the same ANEES to 5 digits; P is positive definite by
-    construction (Joseph update, 1e-12 I added each step), and the normalisation keeps the
-    factorisation well conditioned across the states' scales (mm to rad)."""
+    ``D^-1 P D^-1`` (``D = sqrt(diag P)``; 1e-12 added to its unit diagonal). Where that
+    factorisation fails, P is indefinite beyond round-off (seen once in 240000 steps: rough
+    ground, 200 runs, run 68, step 1195) and 1e-3 is added instead, so one such step does
+    not turn the time-mean ANEES into NaN.
+    This was an eigen-decomposition (``eigh``, eigenvalues floored at 1e-14 of the
+    largest), which took 40% of the filter's time on one core (200 runs x 15 s: 1.85 s
+    against 1.15 s with the Cholesky factor) for the same ANEES to 5 digits; P is positive
+    definite by construction (Joseph update, 1e-12 I added each step), and the
+    normalisation keeps the factorisation well conditioned across the states' scales."""
     e = x - truth
     dinv = 1.0 / jnp.sqrt(jnp.diag(P))
-    C = P * dinv[:, None] * dinv[None, :] + 1e-12 * jnp.eye(P.shape[0])
-    L = jnp.linalg.cholesky(C)
-    w = jax.scipy.linalg.solve_triangular(L, e * dinv, lower=True)
-    return w @ w
+    C = P * dinv[:, None] * dinv[None, :]
+    eye = jnp.eye(P.shape[0])
+
+    def q(jitter):
+        L = jnp.linalg.cholesky(C + jitter * eye)
+        w = jax.scipy.linalg.solve_triangular(L, e * dinv, lower=True)
+        return w @ w
+
+    q1 = q(1e-12)
+    return jnp.where(jnp.isfinite(q1), q1, q(1e-3))
 
 
 def filter_step(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig, state: FilterState,

@@ -332,11 +332,18 @@ def test_rough_terrain_regression():
     assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 1.0
     assert np.rad2deg(np.max(np.abs(err))) < 2.0
     assert not bool(V.lost_track(err, sd, drive.dt).lost)
+    # 0.940 deg RMS, 1.365 max (0.639 / 1.102 with the matched height walk, height_gain=1,
+    # before issue 15's fourth pass: this drive is worse, the 200 rough runs better)
     fl = jax.tree.map(np.asarray, out.flags)
-    # the shallow laser does jump here (4 times: fewer since the element heights no longer
-    # step where the front wheel crosses a grid cell)
-    assert fl.jump[:, 1].sum() >= 3
     assert not fl.used[fl.jump[:, 1] | fl.grazing[:, 1], 1].any()
+    # the shallow laser's jump test: with the matched height walk it fires here (4 times);
+    # with the calibrated walk (x5) the element's hit-distance sigma is larger and the same
+    # hit shifts stay inside its 3 sigma + 3 cm (0 jumps), a jumped range is never used
+    out1 = jax.jit(lambda i: V.vertical_filter(V.roughness_noise(0.03, 0.3, height_gain=1.0), i,
+                                               vehicle, prior, cfg))(inputs)
+    fl1 = jax.tree.map(np.asarray, out1.flags)
+    assert fl1.jump[:, 1].sum() >= 3
+    assert not fl1.used[fl1.jump[:, 1] | fl1.grazing[:, 1], 1].any()
 
 
 def test_rough_terrain_regression_six_drives():
@@ -352,7 +359,10 @@ def test_rough_terrain_regression_six_drives():
     as independent information, left for later). Since consecutive cells of one laser's
     track are taken as correlated where the front wheel crosses them
     (``FilterConfig.track_window``), that lost drive is worse (RMS 1.15 -> 1.45 deg, max
-    1.64 -> 2.12 deg) and the other five are unchanged (RMS 0.62 deg, max 1.37 deg)."""
+    1.64 -> 2.12 deg) and the other five are unchanged (RMS 0.62 deg, max 1.37 deg).
+    Fourth pass: with the height walk calibrated (``roughness_noise(height_gain=5)``) none is
+    lost (drive 4: RMS 1.45 -> 0.69 deg, largest |error| / sigma 5.6 -> 2.3); all six: RMS
+    0.598 deg, max 1.27 deg."""
     vehicle = V.Vehicle()
     drive = SV.DriveConfig(duration=20.0)
     sig, ell = 0.03, 0.3
@@ -373,8 +383,8 @@ def test_rough_terrain_regression_six_drives():
     err = np.asarray(out.mean[..., 0] - truth.theta_r)
     sd = np.sqrt(np.asarray(out.var[..., 0]))
     lost = np.asarray(V.lost_track(err, sd, drive.dt).lost)
-    np.testing.assert_array_equal(np.flatnonzero(lost), [4])     # was [0, 1, 2, 4, 5]
-    kept = np.arange(6) != 4
+    np.testing.assert_array_equal(np.flatnonzero(lost), [])      # was [4], before [0, 1, 2, 4, 5]
+    kept = np.arange(6) >= 0                                     # all six (was all but 4)
     assert np.rad2deg(np.sqrt(np.mean(err[kept] ** 2))) < 0.7    # 0.62
     assert np.rad2deg(np.max(np.abs(err[kept]))) < 1.5           # 1.37
     assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.9          # 0.82 (0.72 before, was 1.22)

@@ -332,11 +332,18 @@ def test_rough_terrain_regression():
     assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 1.0
     assert np.rad2deg(np.max(np.abs(err))) < 2.0
     assert not bool(V.lost_track(err, sd, drive.dt).lost)
+    # 0.940 deg RMS, 1.365 max (0.639 / 1.102 with the matched height walk, height_gain=1,
+    # before issue 15's fourth pass: this drive is worse, the 200 rough runs better)
     fl = jax.tree.map(np.asarray, out.flags)
-    # the shallow laser does jump here (4 times: fewer since the element heights no longer
-    # step where the front wheel crosses a grid cell)
-    assert fl.jump[:, 1].sum() >= 3
     assert not fl.used[fl.jump[:, 1] | fl.grazing[:, 1], 1].any()
+    # the shallow laser's jump test: with the matched height walk it fires here (4 times);
+    # with the calibrated walk (x5) the element's hit-distance sigma is larger and the same
+    # hit shifts stay inside its 3 sigma + 3 cm (0 jumps), a jumped range is never used
+    out1 = jax.jit(lambda i: V.vertical_filter(V.roughness_noise(0.03, 0.3, height_gain=1.0), i,
+                                               vehicle, prior, cfg))(inputs)
+    fl1 = jax.tree.map(np.asarray, out1.flags)
+    assert fl1.jump[:, 1].sum() >= 3
+    assert not fl1.used[fl1.jump[:, 1] | fl1.grazing[:, 1], 1].any()
 
 
 def test_rough_terrain_regression_six_drives():
@@ -352,7 +359,10 @@ def test_rough_terrain_regression_six_drives():
     as independent information, left for later). Since consecutive cells of one laser's
     track are taken as correlated where the front wheel crosses them
     (``FilterConfig.track_window``), that lost drive is worse (RMS 1.15 -> 1.45 deg, max
-    1.64 -> 2.12 deg) and the other five are unchanged (RMS 0.62 deg, max 1.37 deg)."""
+    1.64 -> 2.12 deg) and the other five are unchanged (RMS 0.62 deg, max 1.37 deg).
+    Fourth pass: with the height walk calibrated (``roughness_noise(height_gain=5)``) none is
+    lost (drive 4: RMS 1.45 -> 0.69 deg, largest |error| / sigma 5.6 -> 2.3); all six: RMS
+    0.598 deg, max 1.27 deg."""
     vehicle = V.Vehicle()
     drive = SV.DriveConfig(duration=20.0)
     sig, ell = 0.03, 0.3
@@ -373,9 +383,61 @@ def test_rough_terrain_regression_six_drives():
     err = np.asarray(out.mean[..., 0] - truth.theta_r)
     sd = np.sqrt(np.asarray(out.var[..., 0]))
     lost = np.asarray(V.lost_track(err, sd, drive.dt).lost)
-    np.testing.assert_array_equal(np.flatnonzero(lost), [4])     # was [0, 1, 2, 4, 5]
-    kept = np.arange(6) != 4
+    np.testing.assert_array_equal(np.flatnonzero(lost), [])      # was [4], before [0, 1, 2, 4, 5]
+    kept = np.arange(6) >= 0                                     # all six (was all but 4)
     assert np.rad2deg(np.sqrt(np.mean(err[kept] ** 2))) < 0.7    # 0.62
     assert np.rad2deg(np.max(np.abs(err[kept]))) < 1.5           # 1.37
     assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.9          # 0.82 (0.72 before, was 1.22)
     assert np.rad2deg(np.max(np.abs(err))) < 2.3                 # 2.12 (1.63 before, was 2.90)
+
+
+#: the flat run's NLLs from the two-factorisation implementation at 0c02cda
+NLL_SENSORS_FLAT_0C02CDA = -6611.819729530647
+NLL_FLAT_0C02CDA = -7043.407889158692
+
+
+def test_vertical_sensor_row_nll_is_the_marginal_of_the_leading_rows():
+    """``kalman.condition`` returns the Cholesky factor of S; its leading block factors S's
+    leading block, which is how the vertical filter's sensor-row NLL (the marginal density of
+    the leading laser / IMU / gyro rows) is computed without a second factorisation (issue
+    15, fourth pass). Reference: the Gaussian log-density of the leading rows, by a dense
+    solve and slogdet."""
+    from jaxsam.filters.kalman import condition
+    rng = np.random.default_rng(0)
+    n, q, k = 7, 9, 6
+    A = rng.normal(size=(n, n))
+    P = A @ A.T + 0.1 * np.eye(n)
+    H = rng.normal(size=(q, n))
+    B = rng.normal(size=(q, q))
+    R = 0.1 * (B @ B.T) + 0.05 * np.eye(q)
+    nu = rng.normal(size=q)
+    S = H @ P @ H.T + R
+    up = condition(jnp.zeros(n), jnp.asarray(P), jnp.asarray(P @ H.T), jnp.asarray(S),
+                   jnp.asarray(nu), H=jnp.asarray(H), R=jnp.asarray(R))
+    L = np.asarray(up.chol)
+    np.testing.assert_allclose(L @ L.T, S, rtol=1e-10, atol=1e-10)
+    w = np.linalg.solve(L[:k, :k], nu[:k])
+    nll_k = 0.5 * (w @ w + 2 * np.sum(np.log(np.diag(L[:k, :k]))) + k * np.log(2 * np.pi))
+    Sk = S[:k, :k]
+    ref = 0.5 * (nu[:k] @ np.linalg.solve(Sk, nu[:k]) + np.linalg.slogdet(Sk)[1]
+                 + k * np.log(2 * np.pi))
+    assert nll_k == pytest.approx(ref, rel=1e-12)
+
+
+def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
+    """The step's NEES is ``e^T P^-1 e`` (now by a Cholesky factor, was ``eigh``): equal to a
+    dense solve on the returned covariances; and the sensor-row NLL of the flat run equals
+    the value of the two-factorisation implementation (0c02cda): the fourth pass made both
+    faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number."""
+    truth, inputs = setup["runs"]["flat"]
+    xt = SV.truth_states(truth)
+    vehicle, prior = setup["vehicle"], setup["prior"]
+    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True)
+    out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
+                                                 truth=t))(inputs, xt)
+    e = np.asarray(out.mean - xt)
+    P = np.asarray(out.cov)
+    ref = np.einsum("ti,ti->t", e, np.linalg.solve(P, e[..., None])[..., 0])
+    np.testing.assert_allclose(np.asarray(out.nees), ref, rtol=1e-7)
+    assert float(out.nll_sensors) == pytest.approx(NLL_SENSORS_FLAT_0C02CDA, rel=1e-9)
+    assert float(out.nll) == pytest.approx(NLL_FLAT_0C02CDA, rel=1e-9)

@@ -16,12 +16,14 @@
    filter's sigmas that have a simulated truth (``range``, ``imu``, ``gyro``, ``body``)
    start 3x off; the rest stay at their defaults.
 
-``--quick`` fits at small settings (4 runs of 20 poses, 10 optimiser steps, no EKF, no
+``--quick`` fits at small settings (4 runs of 20 poses, up to 100 optimiser steps, no EKF, no
 standard errors); options given explicitly are kept. Measured (2026-12-17, one core of the
 2-core machine, idle): 28 s wall with the compilation cache warm (a second run; the command
 line keeps it in ``$JAXSAM_CACHE_DIR``); 111 s from an empty cache, of which ~75 s compile
 the loss gradient (one BFGS step: an LM solve, the exact-Newton polish, the Laplace terms
-and their implicit backward). The fit is a smoke test, not converged.
+and their implicit backward). Each later step takes ~0.01-0.03 s. With 10 steps the fit
+stalled at the start; with 100 (and :func:`jaxsam.tuning.tune` restarting BFGS after three
+rejected steps in a row) it ends at fitted/true 0.55 / 0.85 / 1.22 / 1.00 / 0.99.
 
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """
@@ -61,7 +63,7 @@ def add_arguments(parser):
 
 
 #: What ``--quick`` sets, for the options the user left at their defaults.
-QUICK = {"runs": 4, "num_steps": 20, "num_landmarks": 8, "max_steps": 10, "skip_ekf": True,
+QUICK = {"runs": 4, "num_steps": 20, "num_landmarks": 8, "max_steps": 100, "skip_ekf": True,
          "unrolled_iters": 5, "timing_reps": 1}
 
 

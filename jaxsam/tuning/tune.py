@@ -106,6 +106,10 @@ def _check(params0, data):
         raise ValueError(f"tune: every data leaf needs the same leading batch axis, got sizes {sizes}")
 
 
+#: Rejected optimiser steps in a row after which :func:`tune` restarts the quasi-Newton model.
+RESTART_AFTER = 3
+
+
 def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
          verbose: bool = True, print_fn: Callable = print, names=None,
          batch_size="auto") -> TuneResult:
@@ -153,7 +157,7 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
             print_fn(f"tune: step 0 loss {f0:.6g} params {np.array2string(flat(params0), precision=4)}")
         return f0
 
-    done, n = False, 0
+    done, n, stuck = False, 0, 0
     if max_steps < 1:
         losses[0] = first_loss(None, None)
     while n < max_steps:
@@ -165,6 +169,16 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
         done = bool(done)
         # ``y`` is the last accepted point; the loss there is in the state
         f = float(state.f_info.f) if hasattr(state, "f_info") else float(value(y, data))
+        # a quasi-Newton model gone indefinite (the Laplace loss is not convex) leaves BFGS
+        # rejecting every trial point: after RESTART_AFTER rejections in a row, start its
+        # model again (identity) from the last accepted point
+        moved = any(not np.array_equal(np.asarray(a), np.asarray(b))
+                    for a, b in zip(jax.tree.leaves(y), jax.tree.leaves(history[-1])))
+        stuck = 0 if moved else stuck + 1
+        if stuck >= RESTART_AFTER and not done:
+            state, stuck = solver.init(fn, y, data, options, f_struct, None, tags), 0
+            if verbose:
+                print_fn(f"tune: step {n}: {RESTART_AFTER} rejected steps in a row, quasi-Newton model restarted")
         history.append(y)
         losses.append(f)
         if verbose:

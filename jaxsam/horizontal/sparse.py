@@ -22,7 +22,7 @@ variables. :class:`SparseCholesky` factors ``P H P^T = L L^T`` in pure JAX:
   the same schedule.
 - **Compiled form** (``schedule``; ``"auto"`` unrolls small trees): ``"unrolled"`` emits every bucket as its own kernels
   (about ten each: the fastest step, but XLA compiles ~0.9 s per bucket, 27-66 s for Intel
-  and M3500). ``"scan"`` (default) pads the buckets to a few panel classes and runs them as
+  and M3500). ``"scan"`` pads the buckets to a few panel classes and runs them as
   ``lax.scan`` steps that ``lax.switch`` to their class: one set of kernels per class and
   phase (a range of levels), so compile no longer grows with the bucket count (Intel 12 s,
   M3500 12.6 s through ``jaxsam solve``), at 2-3x the factorisation time (M3500 ~50 against
@@ -455,10 +455,7 @@ def _phase_plan(buckets, r, max_classes, max_phases):
     """Split the level-ordered buckets into at most ``max_phases`` phases (contiguous level ranges,
     each its own scan with its own row width and update size), minimising the cost model
     (:data:`_STEP_NS`); each phase merges its buckets' shapes into at most ``max_classes``.
-    Returns ``[(NB per class, steps, U, W, class shapes)]``."""
-    per_phase = max_classes > 0
-    if not per_phase:
-        g_of, g_shapes = _merge_shapes(buckets, -max_classes)
+    Returns ``[(NB per class, steps, U, class shapes)]``."""
     levels = np.unique([b[0] for b in buckets])
     by_level = [[i for i, b in enumerate(buckets) if b[0] == lev] for lev in levels]
     H = len(levels)
@@ -467,20 +464,17 @@ def _phase_plan(buckets, r, max_classes, max_phases):
     def best(a, b):                      # levels a..b-1 as one phase
         if (a, b) not in memo:
             bidx = [i for lv in by_level[a:b] for i in lv]
-            if per_phase:
-                sub, shp = _merge_shapes([buckets[i] for i in bidx], max_classes)
-                of = dict(zip(bidx, sub))
-            else:
-                of, shp = g_of, g_shapes
+            sub, shp = _merge_shapes([buckets[i] for i in bidx], max_classes)
+            of = dict(zip(bidx, sub))
             wmin = max((shp[of[i]][0] + shp[of[i]][1]) * shp[of[i]][0] for i in bidx)
             umin = max(int(np.max(r[buckets[i][1]] * (r[buckets[i][1]] + 1) // 2)) for i in bidx)
             out = None
             for jw in range(3):
                 for ju in range(3):
-                    NB, steps, U, W, cost = _chunking(bidx, buckets, of, shp, r, wmin << jw, max(1, umin) << ju)
+                    NB, steps, U, _, cost = _chunking(bidx, buckets, of, shp, r, wmin << jw, max(1, umin) << ju)
                     cost += _CLASS_NS * len(shp)
                     if out is None or cost < out[0]:
-                        out = (cost, (NB, steps, U, W, shp))
+                        out = (cost, (NB, steps, U, shp))
             memo[a, b] = out
         return memo[a, b]
 
@@ -600,12 +594,12 @@ class SparseCholesky(AbstractLinearSolver):
         if schedule == "scan":
             plan = _phase_plan(buckets, r, max_classes, max_phases)
         elif schedule == "unrolled":     # one phase (a scan of one step, inlined) per bucket
-            plan = [({0: ss.size}, [(0, ss)], max(1, int(np.sum(r[ss] * (r[ss] + 1) // 2))), 0, [(C, R)])
+            plan = [({0: ss.size}, [(0, ss)], max(1, int(np.sum(r[ss] * (r[ss] + 1) // 2))), [(C, R)])
                     for _, ss, C, R in buckets]
         else:
             raise ValueError(f"SparseCholesky: schedule must be 'auto', 'scan' or 'unrolled', got {schedule!r}")
         phases = []
-        for NB, steps, U, W, shapes in plan:
+        for NB, steps, U, shapes in plan:
             ks = sorted(NB)
             tabs = {k: dict(gidx=[], colv=[], rowv=[], pad=[]) for k in ks}
             V = max(NB[k] * sum(shapes[k]) for k in ks)

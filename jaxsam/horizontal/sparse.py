@@ -393,7 +393,7 @@ _STEP_NS, _PANEL_NS, _W_NS, _U_NS, _FLOP_NS = 5000.0, 6.0, 4.0, 10.0, 0.2
 UNROLL_MAX = 12
 
 #: A class's weight against compile time (ns of run time per factorisation it must save).
-_CLASS_NS = 2e5
+_CLASS_NS = 1e6
 
 
 def _merge_shapes(buckets, max_classes):
@@ -403,31 +403,34 @@ def _merge_shapes(buckets, max_classes):
     groups = {}
     for i, (_, ss, C, R) in enumerate(buckets):
         groups.setdefault((C, R), []).append(i)
-
-    def work(C, R, members):
-        return sum(buckets[i][1].size for i in members) * _panel_cost(C, R)
-
-    cl = [(C, R, m, work(C, R, m)) for (C, R), m in groups.items()]
-    while len(cl) > max(1, int(max_classes)):
-        top = None
-        for a in range(len(cl)):
-            for b in range(a + 1, len(cl)):
-                C, R, m = max(cl[a][0], cl[b][0]), max(cl[a][1], cl[b][1]), cl[a][2] + cl[b][2]
-                inc = work(C, R, m) - cl[a][3] - cl[b][3]
-                if top is None or inc < top[0]:
-                    top = (inc, a, b, (C, R, m, work(C, R, m)))
-        _, a, b, merged = top
-        cl = [x for k, x in enumerate(cl) if k not in (a, b)] + [merged]
+    keys = list(groups)
+    Cs = np.array([k[0] for k in keys], np.float64)
+    Rs = np.array([k[1] for k in keys], np.float64)
+    Ns = np.array([sum(buckets[i][1].size for i in groups[k]) for k in keys], np.float64)
+    Ws = Ns * _panel_cost(Cs, Rs)
+    mem = [list(groups[k]) for k in keys]
+    while len(mem) > max(1, int(max_classes)):
+        Cm, Rm = np.maximum.outer(Cs, Cs), np.maximum.outer(Rs, Rs)
+        inc = np.add.outer(Ns, Ns) * _panel_cost(Cm, Rm) - np.add.outer(Ws, Ws)
+        inc[np.tril_indices(len(mem))] = np.inf
+        a, b = np.unravel_index(int(np.argmin(inc)), inc.shape)
+        C, R, N = max(Cs[a], Cs[b]), max(Rs[a], Rs[b]), Ns[a] + Ns[b]
+        m = mem[a] + mem[b]
+        keep = [k for k in range(len(mem)) if k not in (a, b)]
+        mem = [mem[k] for k in keep] + [m]
+        Cs, Rs, Ns = (np.append(x[keep], y) for x, y in ((Cs, C), (Rs, R), (Ns, N)))
+        Ws = np.append(Ws[keep], N * _panel_cost(C, R))
     of = np.empty(len(buckets), np.int64)
-    for k, (_, _, m, _) in enumerate(cl):
+    for k, m in enumerate(mem):
         of[m] = k
-    return of, [(C, R) for C, R, _, _ in cl]
+    return of, [(int(C), int(R)) for C, R in zip(Cs, Rs)]
 
 
-def _chunking(bidx, buckets, of, shapes, r, W, U):
+def _chunking(bidx, buckets, of, shapes, r, W, U, steps=False):
     """Steps of one phase for row width ``W`` and update count ``U``: per class ``NB`` (panels
     per step, at most what fits both; the count that minimises the modelled cost of its buckets),
-    the steps ``[(class, supernodes)]``, the widest row and largest update used, and the cost."""
+    the steps ``[(class, supernodes)]`` (with ``steps``, else None), the widest row and largest
+    update used, and the cost."""
     members = {}
     for i in bidx:
         members.setdefault(of[i], []).append(buckets[i][1].size)
@@ -436,19 +439,22 @@ def _chunking(bidx, buckets, of, shapes, r, W, U):
         C, R = shapes[k]
         fit = max(1, min(W // ((C + R) * C), U // max(1, R * (R + 1) // 2)))
         per = _FLOP_NS * _panel_cost(C, R) + _PANEL_NS * (C + R) * C
-        cands = {min(fit, x) for x in nbs} | {min(fit, -(-x // m)) for x in nbs for m in (2, 3, 4)}
-        NB[k] = min(cands, key=lambda q: sum(-(-x // q) * (_STEP_NS + q * per) for x in nbs))
-    steps, Um, cost = [], 1, 0.0
+        x = np.array(nbs)
+        cands = {min(fit, v) for v in nbs} | {min(fit, -(-v // m)) for v in nbs for m in (2, 3, 4)}
+        NB[k] = min(sorted(cands), key=lambda q: float(np.sum(-(-x // q)) * (_STEP_NS + q * per)))
+    out, Um, cost, T = [] if steps else None, 1, 0.0, 0
     for i in bidx:
         k, ss = of[i], buckets[i][1]
         C, R = shapes[k]
-        for lo in range(0, ss.size, NB[k]):
-            part = ss[lo:lo + NB[k]]
-            steps.append((k, part))
-            Um = max(Um, int(np.sum(r[part] * (r[part] + 1) // 2)))
-            cost += _STEP_NS + NB[k] * (_FLOP_NS * _panel_cost(C, R) + _PANEL_NS * (C + R) * C)
+        q = r[ss] * (r[ss] + 1) // 2
+        los = np.arange(0, ss.size, NB[k])
+        Um = max(Um, int(np.max(np.add.reduceat(q, los))))
+        T += los.size
+        cost += los.size * (_STEP_NS + NB[k] * (_FLOP_NS * _panel_cost(C, R) + _PANEL_NS * (C + R) * C))
+        if steps:
+            out.extend((k, ss[lo:lo + NB[k]]) for lo in los)
     Wm = max(NB[k] * (shapes[k][0] + shapes[k][1]) * shapes[k][0] for k in NB)
-    return NB, steps, Um, Wm, cost + len(steps) * (_W_NS * Wm + _U_NS * Um)
+    return NB, out, Um, Wm, cost + T * (_W_NS * Wm + _U_NS * Um)
 
 
 def _phase_plan(buckets, r, max_classes, max_phases):
@@ -471,10 +477,10 @@ def _phase_plan(buckets, r, max_classes, max_phases):
             out = None
             for jw in range(3):
                 for ju in range(3):
-                    NB, steps, U, _, cost = _chunking(bidx, buckets, of, shp, r, wmin << jw, max(1, umin) << ju)
-                    cost += _CLASS_NS * len(shp)
+                    args = (bidx, buckets, of, shp, r, wmin << jw, max(1, umin) << ju)
+                    cost = _chunking(*args)[-1] + _CLASS_NS * len(shp)
                     if out is None or cost < out[0]:
-                        out = (cost, (NB, steps, U, shp))
+                        out = (cost, args)
             memo[a, b] = out
         return memo[a, b]
 
@@ -487,11 +493,16 @@ def _phase_plan(buckets, r, max_classes, max_phases):
             for a in range(b):
                 if f[p - 1][a][1] is None:
                     continue
-                c, plan = best(a, b)
+                c, args = best(a, b)
                 tot = f[p - 1][a][0] + c
                 if tot < f[p][b][0]:
-                    f[p][b] = (tot, f[p - 1][a][1] + [plan])
-    return min((f[p][H] for p in range(1, max_phases + 1)), key=lambda x: x[0])[1]
+                    f[p][b] = (tot, f[p - 1][a][1] + [args])
+    plan = min((f[p][H] for p in range(1, max_phases + 1)), key=lambda x: x[0])[1]
+    out = []
+    for args in plan:
+        NB, steps, U, _, _ = _chunking(*args, steps=True)
+        out.append((NB, steps, U, args[3]))
+    return out
 
 
 class SparseCholesky(AbstractLinearSolver):
@@ -533,7 +544,7 @@ class SparseCholesky(AbstractLinearSolver):
     phases: tuple          # _Phase: scans over the schedule, in order
 
     def __init__(self, problem, *, leaf_size: int = 8, merge_slack: float = 2e5,
-                 schedule: str = "auto", max_classes: int = 4, max_phases: int = 3):
+                 schedule: str = "auto", max_classes: int = 3, max_phases: int = 4):
         st, gcols = sparse_structure(problem, leaf_size)
         n = problem.num_variables
         S = len(st.cols)

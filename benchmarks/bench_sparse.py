@@ -190,7 +190,7 @@ def main(argv=None) -> int:
                    "iterations": int(sol.iterations), "status": int(sol.status),
                    "final_chi2": float(sol.cost), "load": load}
             if isinstance(ls, SparseCholesky):
-                row.update(nnz_L=ls.nnz, mflop=ls.flops / 1e6, buckets=len(ls.buckets), height=ls.height)
+                row.update(nnz_L=ls.nnz, mflop=ls.flops / 1e6, steps=ls.num_steps, height=ls.height)
             rows.append(row)
             print(json.dumps(row), flush=True)
         if not a.no_gtsam:

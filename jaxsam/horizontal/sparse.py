@@ -24,9 +24,9 @@ variables. :class:`SparseCholesky` factors ``P H P^T = L L^T`` in pure JAX:
   (about ten each: the fastest step, but XLA compiles ~0.9 s per bucket, 27-66 s for Intel
   and M3500). ``"scan"`` pads the buckets to a few panel classes and runs them as
   ``lax.scan`` steps that ``lax.switch`` to their class: one set of kernels per class and
-  phase (a range of levels), so compile no longer grows with the bucket count (Intel 12 s,
-  M3500 12.6 s through ``jaxsam solve``), at 2-3x the factorisation time (M3500 ~50 against
-  ~20 ms; padding and per-step overhead). The scatters run outside the switch, with the
+  phase (a range of levels), so compile no longer grows with the bucket count (Intel 6.4 s,
+  M3500 10.0-10.5 s through ``jaxsam solve``), at ~2x the factorisation time (M3500 ~37
+  against ~15-19 ms; padding and per-step overhead). The scatters run outside the switch, with the
   same shapes in every class: inside a branch XLA copies the updated buffer at every step.
 
 Cost per factorisation: ``sum_s (c^3/3 + r c^2 + r^2 c)`` flops over the supernodes (see

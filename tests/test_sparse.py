@@ -242,3 +242,47 @@ def test_unrolled_schedule_matches_scan_and_dense(loop):
     assert abs(float(lds[1]) - float(ld2)) <= 1e-10 * abs(float(ld2))
     with pytest.raises(ValueError, match="schedule"):
         SparseCholesky(p, schedule="loop")
+
+
+def _merge_shapes_reference(buckets, max_classes):
+    """The planner's greedy shape merging written plainly (pair loops): the reference for the
+    vectorised :func:`jaxsam.horizontal.sparse._merge_shapes`."""
+    from jaxsam.horizontal.sparse import _panel_cost
+    groups = {}
+    for i, (_, ss, C, R) in enumerate(buckets):
+        groups.setdefault((C, R), []).append(i)
+
+    def work(C, R, m):
+        return sum(buckets[i][1].size for i in m) * _panel_cost(C, R)
+
+    cl = [(C, R, m, work(C, R, m)) for (C, R), m in groups.items()]
+    while len(cl) > max(1, max_classes):
+        top = None
+        for a in range(len(cl)):
+            for b in range(a + 1, len(cl)):
+                C, R, m = max(cl[a][0], cl[b][0]), max(cl[a][1], cl[b][1]), cl[a][2] + cl[b][2]
+                inc = work(C, R, m) - cl[a][3] - cl[b][3]
+                if top is None or inc < top[0]:
+                    top = (inc, a, b, (C, R, m, work(C, R, m)))
+        _, a, b, merged = top
+        cl = [x for k, x in enumerate(cl) if k not in (a, b)] + [merged]
+    of = np.empty(len(buckets), np.int64)
+    for k, (_, _, m, _) in enumerate(cl):
+        of[m] = k
+    return of, [(C, R) for C, R, _, _ in cl]
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_shape_merging_matches_the_plain_greedy(seed):
+    from jaxsam.horizontal.sparse import _SIZES, _merge_shapes
+    rng = np.random.default_rng(seed)
+    sizes = _SIZES[:12]
+    buckets = [(0, np.arange(rng.integers(1, 40)), int(rng.choice(sizes)), int(rng.choice(sizes)))
+               for _ in range(int(rng.integers(3, 25)))]
+    for k in (1, 2, 3, 5):
+        of, shapes = _merge_shapes(buckets, k)
+        of_ref, shapes_ref = _merge_shapes_reference(buckets, k)
+        assert shapes == shapes_ref and np.array_equal(of, of_ref)
+        assert len(shapes) <= k
+        for i, (_, _, C, R) in enumerate(buckets):      # every bucket fits its class
+            assert C <= shapes[of[i]][0] and R <= shapes[of[i]][1]

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-__all__ = ["TuneResult", "tune", "batch_loss"]
+__all__ = ["TuneResult", "tune", "batch_loss", "batch_value_and_grad"]
 
 
 class TuneResult(NamedTuple):
@@ -34,6 +34,9 @@ class TuneResult(NamedTuple):
         num_steps: optimiser steps taken.
         converged: whether the optimiser's termination test passed.
         seconds: wall time of the optimisation (s), compile included.
+        value_and_grad: ``params -> (mean loss, its gradient)`` over the batch, the compiled
+            function the fit used (:func:`batch_value_and_grad`): for more evaluations
+            (standard errors) without another compile.
     """
 
     params: object
@@ -42,6 +45,7 @@ class TuneResult(NamedTuple):
     num_steps: int
     converged: bool
     seconds: float
+    value_and_grad: Callable = None
 
 
 def _batch_size(batch_size):
@@ -89,6 +93,56 @@ def _value_with_gradient(f: Callable, y):
         return value, dot
 
     return g(y)
+
+
+def batch_value_and_grad(loss: Callable, data, batch_size="auto") -> Callable:
+    """``params -> (mean_b loss(params, data[b]), its gradient)``, compiled once.
+
+    ``batch_size=1`` (``"auto"`` on CPU): one ``jax.jit(jax.value_and_grad(loss))`` of a
+    *single* run, called run by run and averaged on the host. Its program is the loss of one
+    run, not a ``lax.map`` over the batch with its reverse pass: ``jaxsam tune --quick``
+    (4 runs) compiles it in about two thirds of the CPU time of the mapped batch's gradient.
+    Otherwise (``None`` or ``k > 1``): ``jax.value_and_grad`` of :func:`batch_loss`.
+    """
+    batch_size = _batch_size(batch_size)
+    if batch_size != 1:
+        vg_batch = jax.jit(jax.value_and_grad(lambda p, d: batch_loss(loss, p, d, batch_size)))
+        return lambda p: vg_batch(p, data)
+    vg = jax.jit(jax.value_and_grad(loss))
+    host = jax.tree.map(np.asarray, data)      # slicing on the host compiles nothing
+    n = int(np.shape(jax.tree.leaves(host)[0])[0])
+    runs = [jax.device_put(jax.tree.map(lambda x, i=i: x[i], host)) for i in range(n)]
+
+    def value_and_grad(p):
+        outs = [vg(p, r) for r in runs]
+        value = np.mean([np.asarray(v) for v, _ in outs])
+        grad = jax.tree.map(lambda *g: np.mean(np.stack([np.asarray(x) for x in g]), 0), *[g for _, g in outs])
+        return jnp.asarray(value), jax.tree.map(jnp.asarray, grad)
+
+    return value_and_grad
+
+
+@jax.custom_jvp
+def _given(y, f, g):
+    """``f``, a loss already evaluated at ``y``, whose derivative at ``y`` is ``g``."""
+    return f
+
+
+@_given.defjvp
+def _given_jvp(primals, tangents):
+    _, f, g = primals
+    dy = tangents[0]
+    return f, sum(jnp.vdot(a, b) for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(dy)))
+
+
+def _fn_given(y, args):
+    f, g = args
+    return _given(y, f, g), None
+
+
+def _given_args(vg, y):
+    f, g = vg(y)
+    return jnp.asarray(f, dtype=jnp.float64), g
 
 
 def _check(params0, data):
@@ -139,20 +193,35 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
 
     options, tags = {}, frozenset()
     f_struct = jax.ShapeDtypeStruct((), jnp.float64)
+    t0 = time.perf_counter()
+    state = solver.init(fn, params0, data, options, f_struct, None, tags)
+    # quasi-Newton / gradient-descent states say where the next step evaluates (``y_eval``):
+    # the loss and its gradient are then computed there by one separately compiled function
+    # (:func:`batch_value_and_grad`, also the result's ``value_and_grad``) and handed to
+    # the step, whose compiled program holds no loss at all
+    given = hasattr(state, "y_eval") and hasattr(state, "f_info")
+    vg = batch_value_and_grad(loss, data, batch_size)
+    if given:
+        fn = _fn_given
+        state = solver.init(fn, params0, None, options, f_struct, None, tags)
     step = eqx.filter_jit(lambda y, state, args: solver.step(fn, y, args, options, state, tags))
     term = eqx.filter_jit(lambda y, state, args: solver.terminate(fn, y, args, options, state, tags))
     value = eqx.filter_jit(lambda y, args: fn(y, args)[0])
-    t0 = time.perf_counter()
-    state = solver.init(fn, params0, data, options, f_struct, None, tags)
     y = params0
     history, losses = [params0], [None]
     flat = lambda p: np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(p)])  # noqa: E731
+
+    def step_args(state):
+        return _given_args(vg, state.y_eval) if given else data
 
     def first_loss(y1, state1):
         # optimistix's quasi-Newton first step evaluates (and accepts) params0 itself: its
         # loss is in the state, so the forward loss need not be compiled apart
         same = all(bool(np.array_equal(a, b)) for a, b in zip(jax.tree.leaves(y1), jax.tree.leaves(params0)))
-        f0 = float(state1.f_info.f) if same and hasattr(state1, "f_info") else float(value(params0, data))
+        if same and hasattr(state1, "f_info"):
+            f0 = float(state1.f_info.f)
+        else:
+            f0 = float(vg(params0)[0]) if given else float(value(params0, data))
         if verbose:
             print_fn(f"tune: step 0 loss {f0:.6g} params {np.array2string(flat(params0), precision=4)}")
         return f0
@@ -161,14 +230,15 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
     if max_steps < 1:
         losses[0] = first_loss(None, None)
     while n < max_steps:
-        y, state, _ = step(y, state, data)
+        args = step_args(state)
+        y, state, _ = step(y, state, args)
         n += 1
         if n == 1:
             losses[0] = first_loss(y, state)
-        done, result = term(y, state, data)
+        done, result = term(y, state, args)
         done = bool(done)
         # ``y`` is the last accepted point; the loss there is in the state
-        f = float(state.f_info.f) if hasattr(state, "f_info") else float(value(y, data))
+        f = float(state.f_info.f) if hasattr(state, "f_info") else float(value(y, args))
         # a quasi-Newton model gone indefinite (the Laplace loss is not convex) leaves BFGS
         # rejecting every trial point: after RESTART_AFTER rejections in a row, start its
         # model again (identity) from the last accepted point
@@ -176,7 +246,7 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
                     for a, b in zip(jax.tree.leaves(y), jax.tree.leaves(history[-1])))
         stuck = 0 if moved else stuck + 1
         if stuck >= RESTART_AFTER and not done:
-            state, stuck = solver.init(fn, y, data, options, f_struct, None, tags), 0
+            state, stuck = solver.init(fn, y, args, options, f_struct, None, tags), 0
             if verbose:
                 print_fn(f"tune: step {n}: {RESTART_AFTER} rejected steps in a row, quasi-Newton model restarted")
         history.append(y)
@@ -187,4 +257,4 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
                      f" {time.perf_counter() - t0:.1f}s")
         if done:
             break
-    return TuneResult(y, history, np.asarray(losses), n, done, time.perf_counter() - t0)
+    return TuneResult(y, history, np.asarray(losses), n, done, time.perf_counter() - t0, vg)

@@ -47,7 +47,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .linear import DenseCholesky, dense_normal_equations, linearize
+from .linear import DenseCholesky, DenseSystem, dense_normal_equations, linearize
 from .problem import Problem, Values, cost
 
 __all__ = ["ImplicitAdjoint", "exact_hessian", "gradient", "hessian_vector_product", "pcg",
@@ -194,14 +194,15 @@ class ImplicitAdjoint(eqx.Module):
 
 
 def _polish(problem, sol, solver, adj):
-    """The forward's Newton stage: ``(values, status)``."""
+    """The forward's Newton stage: ``(values, status, H)``, ``H`` the last exact Hessian
+    the dense stage built (masked: fixed rows and columns identity; ``None`` for PCG)."""
     from .solver import CONVERGED, FAILED, MAX_ITERS, damped_loop
     if adj.dense(problem):
-        pol, _ = damped_loop(problem, sol.values, newton_solver(adj.newton_max_steps, adj.newton_step_tol))
+        pol, system = damped_loop(problem, sol.values, newton_solver(adj.newton_max_steps, adj.newton_step_tol))
         # the Newton stage decides convergence (the first stage only has to reach its basin)
         ok = pol.status == CONVERGED
         status = jnp.where(ok, CONVERGED, jnp.where(sol.status == FAILED, FAILED, MAX_ITERS))
-        return pol.values, status
+        return pol.values, status, system.H
     ls = solver.linear_solver
     free = problem.free_mask()
 
@@ -212,31 +213,36 @@ def _polish(problem, sol, solver, adj):
         return problem.layout.retract(v, free * d), None
 
     v = jax.lax.scan(step, sol.values, None, length=int(adj.polish_steps))[0]
-    return v, sol.status
+    return v, sol.status, None
 
 
 def _forward(problem, values0, solver, adj, polish):
+    """``((values, iterations, status, damping), (H, gn))``: the solution, and for the dense
+    backward the polish's last exact Hessian ``H`` and the first stage's last Gauss-Newton
+    matrix ``gn`` (``None`` where not built)."""
     from .solver import damped_loop
-    sol, _ = damped_loop(problem, values0, solver)
+    sol, system = damped_loop(problem, values0, solver)
+    gn = system.H if isinstance(system, DenseSystem) else None
     if not polish:
-        return sol.values, sol.iterations, sol.status, sol.damping
-    v, status = _polish(problem, sol, solver, adj)
-    return v, sol.iterations, status, sol.damping
+        return (sol.values, sol.iterations, sol.status, sol.damping), (None, gn)
+    v, status, H = _polish(problem, sol, solver, adj)
+    return (v, sol.iterations, status, sol.damping), (H, gn)
 
 
 @eqx.filter_custom_vjp
 def _implicit(vjp_arg, solver, adj):
-    return _forward(*vjp_arg, solver, adj, adj.polish_primal)
+    return _forward(*vjp_arg, solver, adj, adj.polish_primal)[0]
 
 
 @_implicit.def_fwd
 def _implicit_fwd(perturbed, vjp_arg, solver, adj):
-    out = _forward(*vjp_arg, solver, adj, True)
-    return out, out[0]
+    out, (H, gn) = _forward(*vjp_arg, solver, adj, True)
+    return out, (out[0], H, gn)
 
 
 @_implicit.def_bwd
-def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, adj):
+def _implicit_bwd(residuals, grad_obj, perturbed, vjp_arg, solver, adj):
+    values, H, gn = residuals
     problem, _ = vjp_arg
     lay = problem.layout
     vbar = grad_obj[0]
@@ -245,23 +251,29 @@ def _implicit_bwd(values, grad_obj, perturbed, vjp_arg, solver, adj):
     b = lay.flatten(vbar)
     free = problem.free_mask()
     if adj.dense(problem):
-        H, _ = _masked(problem, *exact_hessian(problem, values))
+        # the polish's last exact Hessian, built at most one converged Newton step (below
+        # ``newton_step_tol``) before ``values``: no second copy of the Hessian's code
         L = jax.scipy.linalg.cho_factor(H, lower=True)[0]
-        # not converged (H may be indefinite there): the Gauss-Newton matrix, positive
-        # definite, gives a finite approximate gradient instead of NaN (status flags it)
-        gn = dense_normal_equations(problem, linearize(problem, values)).H
+        # not converged (H may be indefinite there): the Gauss-Newton matrix (the first
+        # stage's last one when dense), positive definite, gives a finite approximate
+        # gradient instead of NaN (status flags it)
+        if gn is None:
+            gn = dense_normal_equations(problem, linearize(problem, values)).H
         L = jnp.where(jnp.all(jnp.isfinite(L)), L, jnp.linalg.cholesky(gn))
         lam = jax.scipy.linalg.cho_solve((L, True), free * b) * free
     else:
         matvec, precond, _ = _exact_ops(problem, values, solver.linear_solver)
         lam, _ = pcg(matvec, free * b, precond, rtol=adj.cg_rtol, max_iters=adj.cg_max_iters)
         lam = free * lam
-    H_lam = hessian_vector_product(problem, values, lam)
     _, vjp_fn = eqx.filter_vjp(lambda p: gradient(p, values), problem)
     (g_problem,) = vjp_fn(-lam)
-    # fixed variables: theta*_fixed = theta0_fixed, and theta*_free moves with them
-    g_values0 = lay.unflatten((1.0 - free) * (b - H_lam))
     p_problem, p_values0 = perturbed
+    if any(jax.tree.leaves(p_values0)):
+        # fixed variables: theta*_fixed = theta0_fixed, and theta*_free moves with them
+        H_lam = hessian_vector_product(problem, values, lam)
+        g_values0 = lay.unflatten((1.0 - free) * (b - H_lam))
+        g_values0 = jax.tree.map(lambda p, g: g if p else None, p_values0, g_values0)
+    else:       # initial values not differentiated (a loss's dead-reckoning start): not traced
+        g_values0 = jax.tree.map(lambda _: None, p_values0)
     g_problem = jax.tree.map(lambda p, g: g if p else None, p_problem, g_problem)
-    g_values0 = jax.tree.map(lambda p, g: g if p else None, p_values0, g_values0)
     return g_problem, g_values0

@@ -213,15 +213,21 @@ def damped_loop(problem: Problem, values: Values, solver):
     lam0 = jnp.asarray(solver.initial_lambda if damped else 0.0)
     # the system is built at the top of an iteration when the values moved (one instance of
     # linearize + build in the compiled loop, not two: ~1-2 s less compile on large files)
-    blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(build, values))
+    if exact or isinstance(ls, DenseCholesky):
+        # the dense system's shape is known: no eval_shape (a trace of the whole build, the
+        # exact Hessian's included: seconds of a cold ``jaxsam tune``)
+        n = problem.num_variables
+        blank = DenseSystem(jnp.zeros((n, n), c0.dtype), jnp.zeros((n,), c0.dtype))
+    else:
+        blank = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), jax.eval_shape(build, values))
     init = (values, c0, blank, lam0, jnp.asarray(2.0), jnp.asarray(0), jnp.asarray(False),
-            jnp.asarray(MAX_ITERS), jnp.asarray(True))
+            jnp.asarray(MAX_ITERS), jnp.asarray(True), jnp.asarray(False))
 
     def cond(c):
         return (c[5] < solver.max_iters) & (~c[6])
 
     def body(c):
-        v, f, system, lam, nu, it, _, _, stale = c
+        v, f, system, lam, nu, it, _, _, stale, pending = c
         system = jax.lax.cond(stale, build, lambda _: system, v)
         delta = ls.solve(problem, system, lam)
         if nielsen:      # predicted chi2 decrease of the damped step (before system changes)
@@ -262,9 +268,16 @@ def damped_loop(problem: Problem, values: Values, solver):
             exhausted = ~finite
         done = conv | exhausted
         status = jnp.where(conv, CONVERGED, jnp.where(exhausted, FAILED, MAX_ITERS))
-        return (v_next, f_next, system, lam_next, nu_next, it + 1, done, status, accept)
+        if exact:
+            # one more iteration once converged: the system it builds (returned: the exact
+            # Hessian of the implicit backward) is then at the converged values, and its
+            # step (~ step_tol^2 by quadratic convergence) is taken if it lowers the cost
+            status = jnp.where(pending, CONVERGED, status)
+            done = pending | (exhausted & ~conv)
+            pending = conv & ~pending
+        return (v_next, f_next, system, lam_next, nu_next, it + 1, done, status, accept, pending)
 
-    v, f, system, lam, _, it, _, status, _ = jax.lax.while_loop(cond, body, init)
+    v, f, system, lam, _, it, _, status, _, _ = jax.lax.while_loop(cond, body, init)
     status = jnp.where(jnp.isfinite(f), status, FAILED)
     return Solution(v, f, c0, it, status, lam), system
 

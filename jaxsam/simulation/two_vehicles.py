@@ -128,6 +128,26 @@ def _visible(pose, point, max_range, fov):
     return (r <= max_range) & (jnp.abs(b) <= 0.5 * fov) & (r > MIN_RANGE)
 
 
+@partial(jax.jit, static_argnums=(1, 2))
+def _layout_draws(key, num_cells: int, m: int):
+    """The landmark grid's random cell order and ``(m, 2)`` jitter in ``[-1, 1)``, one
+    compiled call (the same draws as eager ``split`` / ``permutation`` / ``uniform``, which
+    compile one program each)."""
+    k1, k2 = jax.random.split(key)
+    return jax.random.permutation(k1, num_cells), jax.random.uniform(k2, (m, 2), minval=-1, maxval=1)
+
+
+@partial(jax.jit, static_argnums=2)
+def _visibility(nominal, landmarks, scenario: Scenario):
+    """``(2, T, M)`` landmark visibility from each nominal pose, and the two ``(T,)`` masks of
+    P seeing Q and Q seeing P (rendezvous range), one compiled call."""
+    lm = jnp.stack([jax.vmap(lambda x: _visible(x, landmarks, scenario.max_range, scenario.fov))(nominal[v])
+                    for v in range(2)])
+    a = jax.vmap(lambda x, y: _visible(x, y[:2], scenario.rendezvous_range, scenario.fov))(nominal[0], nominal[1])
+    b = jax.vmap(lambda x, y: _visible(x, y[:2], scenario.rendezvous_range, scenario.fov))(nominal[1], nominal[0])
+    return lm, a, b
+
+
 def make_layout(scenario: Scenario) -> Layout:
     """Landmarks (seeded by ``scenario.seed``), nominal runs and the visibility graph."""
     key = jax.random.PRNGKey(scenario.seed)
@@ -138,9 +158,9 @@ def make_layout(scenario: Scenario) -> Layout:
     ny = int(np.ceil(m / nx))
     gx, gy = np.meshgrid(np.linspace(xmin, xmax, nx), np.linspace(ymin, ymax, ny))
     cells = np.stack([gx.ravel(), gy.ravel()], 1)
-    k1, k2 = jax.random.split(key)
-    pick = np.asarray(jax.random.permutation(k1, cells.shape[0]))[:m]
-    jitter = 0.3 * np.asarray(jax.random.uniform(k2, (m, 2), minval=-1, maxval=1)) * \
+    perm, unif = _layout_draws(key, cells.shape[0], m)
+    pick = np.asarray(perm)[:m]
+    jitter = 0.3 * np.asarray(unif) * \
         np.array([(xmax - xmin) / max(nx - 1, 1), (ymax - ymin) / max(ny - 1, 1)])
     landmarks = jnp.asarray(cells[pick] + jitter)
 
@@ -153,16 +173,14 @@ def make_layout(scenario: Scenario) -> Layout:
     controls = jnp.stack(controls)
     nominal = jnp.stack(nominal)
 
+    vis_lm, a, b = (np.asarray(x) for x in _visibility(nominal, landmarks, scenario))
     obs_pose, obs_lm = [], []
     for v in range(2):
-        vis = np.asarray(jax.vmap(lambda x: _visible(x, landmarks, scenario.max_range, scenario.fov))(nominal[v]))
-        p, l = np.nonzero(vis)
+        p, l = np.nonzero(vis_lm[v])
         obs_pose.append(p.astype(np.int32))
         obs_lm.append(l.astype(np.int32))
 
     # mutual rendezvous: both in range and in the other's field of view
-    a = np.asarray(jax.vmap(lambda x, y: _visible(x, y[:2], scenario.rendezvous_range, scenario.fov))(nominal[0], nominal[1]))
-    b = np.asarray(jax.vmap(lambda x, y: _visible(x, y[:2], scenario.rendezvous_range, scenario.fov))(nominal[1], nominal[0]))
     times = np.nonzero(a & b)[0]
     times = times[times > 0]
     if times.size > scenario.max_rendezvous:

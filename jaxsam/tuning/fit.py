@@ -107,15 +107,20 @@ def csam_setup(num_runs: int, num_steps: int = 100, num_landmarks: int = 24, see
     from ..simulation.two_vehicles import Scenario, make_layout, simulate
     from .losses import csam_laplace_loss, csam_supervised_loss, log_noise
 
+    import equinox as eqx
+    import jax.numpy as jnp
+
     sc = Scenario(num_steps=num_steps, num_landmarks=num_landmarks, slip_vehicle=-1, seed=seed)
     layout = make_layout(sc)
     keys = jax.random.split(jax.random.PRNGKey(seed + 1), num_runs)
     data = jax.jit(jax.vmap(lambda k: simulate(k, sc, layout)))(keys)
     true = NoiseParams.from_scenario(sc)
     init = NoiseParams(*(s * f for s, f in zip(true, SAM_FACTORS)))
-    run0 = jax.tree.map(lambda x: x[0], data)
+    run0 = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[0]), data)   # sliced on the host: no compile
+    # one compiled call (eager, the problem's build compiles dozens of small programs: ~5 s)
+    cp0 = eqx.filter_jit(lambda run, noise: joint_problem(sc, layout, run, noise))(run0, init)
     return CsamSetup(sc, layout, data, run0, true, init, log_noise(init), csam_supervised_loss(sc, layout),
-                     csam_laplace_loss(sc, layout), joint_problem(sc, layout, run0, init))
+                     csam_laplace_loss(sc, layout), cp0)
 
 
 def check_csam_gradients(s: CsamSetup, *, fd_step: float = 1e-5, unrolled_iters: int = 30,

@@ -17,13 +17,19 @@
    start 3x off; the rest stay at their defaults.
 
 ``--quick`` fits at small settings (4 runs of 20 poses, up to 100 optimiser steps, no EKF, no
-standard errors); options given explicitly are kept. Measured (2026-12-17, one core of the
-2-core machine, idle): 28 s wall with the compilation cache warm (a second run; the command
-line keeps it in ``$JAXSAM_CACHE_DIR``); 111 s from an empty cache, of which ~75 s compile
-the loss gradient (one BFGS step: an LM solve, the exact-Newton polish, the Laplace terms
-and their implicit backward). Each later step takes ~0.01-0.03 s. With 10 steps the fit
-stalled at the start; with 100 (and :func:`jaxsam.tuning.tune` restarting BFGS after three
-rejected steps in a row) it ends at fitted/true 0.55 / 0.85 / 1.22 / 1.00 / 0.99.
+standard errors); options given explicitly are kept. Measured (2026-12-22, one core of the
+2-core machine; CPU time = user + sys): from an empty cache 44 s wall (44 s CPU) on an idle
+core, against 131 s wall (81 s CPU; the core shared) before this change. What takes the time
+now (CPU): imports ~1.5 s; the simulation's compile ~6 s (the layout and the first run's
+problem are one compiled call each); the one run's loss value-and-gradient
+(:func:`jaxsam.tuning.tune.batch_value_and_grad`: compiled once, called run by run, its
+program an LM solve, the exact-Newton polish, the Laplace terms and their implicit
+backward, which reuses the polish's last exact Hessian) ~6 s trace and ~21 s XLA compile;
+the BFGS step, which no longer holds the loss (it is handed the loss and gradient at its
+``y_eval``), ~2 s; the fit's 53 steps ~1.5 s. Warm cache (a second run; the command line
+keeps it in ``$JAXSAM_CACHE_DIR``): 16.5 s CPU (33 s wall, the core shared), mostly tracing. With 10 steps the fit stalled at the start; with
+100 (and :func:`jaxsam.tuning.tune` restarting BFGS after three rejected steps in a row) it
+ends at fitted/true 0.55 / 0.85 / 1.22 / 1.00 / 0.99 (the same iterates as before).
 
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """

@@ -211,7 +211,7 @@ def fit_csam(s: CsamSetup, *, max_steps: int = 60, full: bool = True, log: Calla
     from ..horizontal.csam import joint_problem
     from .implicit import implicit_solve
     from .losses import noise_from_log
-    from .tune import batch_loss, tune
+    from .tune import tune
 
     def status(p, run):
         cp = joint_problem(s.sc, s.layout, run, noise_from_log(p))
@@ -233,8 +233,8 @@ def fit_csam(s: CsamSetup, *, max_steps: int = 60, full: bool = True, log: Calla
     m_run = int(sum(int(np.sum(np.asarray(g.weight) > 0)) * g.dim for g in s.cp0.problem.groups))
     se = np.full(len(SIGMA_NAMES), np.nan)
     if full:
-        g_batch = jax.jit(jax.grad(lambda p: batch_loss(s.loss_b, p, s.data, "auto")))
-        se = standard_errors(g_batch, res.params, 1e-3, n_runs * m_run)
+        # the fit's own compiled value-and-gradient: no second compile of the batch's gradient
+        se = standard_errors(lambda p: res.value_and_grad(p)[1], res.params, 1e-3, n_runs * m_run)
         log(f"tune: expected standard error of log sigma (~ relative error) at the fit: "
             f"{np.array2string(se, precision=4)}; |fitted/true - 1| / SE = {np.array2string(rel / se, precision=2)}")
     named = lambda a: dict(zip(SIGMA_NAMES, np.asarray(a).tolist()))  # noqa: E731
@@ -284,7 +284,7 @@ def fit_ekf(num_runs: int, duration: float, seed: int = 0, *, max_steps: int = 6
 
     from .. import vertical as V
     from .ekf import VERTICAL_TRUE_FIELDS
-    from .tune import batch_loss, tune
+    from .tune import tune
 
     inputs, loss, true, init = ekf_setup(num_runs, duration, seed)
     names = sorted(VERTICAL_TRUE_FIELDS)  # pytree (dict) leaf order
@@ -302,8 +302,8 @@ def fit_ekf(num_runs: int, duration: float, seed: int = 0, *, max_steps: int = 6
     rel = {k: abs(fitted[k] / true[k] - 1.0) for k in VERTICAL_TRUE_FIELDS}
     hist = np.exp(np.stack([_flat(h) for h in res.history])) / np.array([true[k] for k in names])[None]
     log("tune: EKF fitted / true = " + ", ".join(f"{k} {fitted[k] / true[k]:.3f}" for k in names))
-    g_batch = jax.jit(jax.grad(lambda p: batch_loss(loss, p, inputs, "auto")))
-    se = dict(zip(names, standard_errors(g_batch, res.params, 1e-3, num_runs * int(inputs.dx.shape[1])).tolist()))
+    se = dict(zip(names, standard_errors(lambda p: res.value_and_grad(p)[1], res.params, 1e-3,
+                                         num_runs * int(inputs.dx.shape[1])).tolist()))
     log("tune: EKF expected standard error of log sigma at the fit: " + ", ".join(f"{k} {se[k]:.4f}" for k in names))
     return {
         "true": true, "initial": init, "fitted": fitted, "relative_error": rel,

@@ -97,11 +97,10 @@ class MrclamDataset(NamedTuple):
 
 
 def default_data_root() -> Path:
-    """``$JAXSAM_DATA`` if set, else ``shared/data`` beside the repository (``../shared/data``)."""
+    """The folder holding the data sets (``mrclam/``, ``g2o/``, ...): ``$JAXSAM_DATA`` if set,
+    else ``data`` in the current directory (the same for a source checkout and a wheel)."""
     env = os.environ.get("JAXSAM_DATA")
-    if env:
-        return Path(env)
-    return Path(__file__).resolve().parents[3] / "shared" / "data"
+    return Path(env) if env else Path.cwd() / "data"
 
 
 def read_table(path, ncols: int, *, time_column: int | None = 0, integer_columns=(),

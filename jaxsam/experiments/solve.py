@@ -44,7 +44,7 @@ __all__ = ["add_arguments", "run", "solve_graph", "solve_graphs", "solve_chunked
 
 _EPILOG = """\
 examples:
-  jaxsam solve ../shared/data/g2o/intel.g2o -o intel-opt.g2o --json intel.json
+  jaxsam solve intel.g2o -o intel-opt.g2o --json intel.json
   jaxsam solve --batch a.g2o b.g2o c.g2o --out-dir optimised/ --json batch.json
 
 The cost is g2o's chi2 = sum_k e_k^T Omega_k e_k with g2o's error conventions

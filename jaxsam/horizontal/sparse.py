@@ -383,6 +383,8 @@ class _Steps(eqx.Module):
 class _Phase(eqx.Module):
     classes: tuple    # _Class per padded panel shape used in this phase
     steps: _Steps
+    dpos: jax.Array   # (T, D) positions of the diagonal of L11 in each step's row of L
+    dmask: jax.Array  # (T, D) 1.0 where the position is one (pads: 0)
 
 
 #: Cost model of one scan step (nanoseconds on one CPU core, measured on M3500's factor): a
@@ -618,9 +620,13 @@ class SparseCholesky(AbstractLinearSolver):
             cls, slot = np.zeros(T, np.int64), np.zeros(T, np.int64)
             usel, utgt = np.zeros((T, U), np.int64), np.full((T, U), TRASH, np.int64)   # pads: trash, sorted
             vidx = np.full((T, V), n, np.int64)
+            D = max(NB[k] * shapes[k][0] for k in ks)
+            dpos, dmask = np.zeros((T, D), np.int64), np.zeros((T, D))
             for j, (k, part) in enumerate(steps):
                 C, R = shapes[k]
                 nbk = NB[k]
+                q, i = np.divmod(np.arange(nbk * C), C)     # every panel's diagonal (pads: 1)
+                dpos[j, :nbk * C], dmask[j, :nbk * C] = q * (C + R) * C + i * C + i, 1.0
                 gidx = np.full((nbk, C + R, C), ZERO, np.int64)
                 uidx = np.full((nbk, R, R), TRASH, np.int64)
                 colv = np.full((nbk, C), n, np.int64)
@@ -653,7 +659,8 @@ class SparseCholesky(AbstractLinearSolver):
                                      for f in ("gidx", "colv", "rowv")),
                                    jax.device_put(np.stack(tabs[k]["pad"]))) for k in ks)
             ints = (cls, slot, usel, utgt, vidx)
-            phases.append(_Phase(classes, _Steps(*(jax.device_put(x.astype(np.int32)) for x in ints))))
+            phases.append(_Phase(classes, _Steps(*(jax.device_put(x.astype(np.int32)) for x in ints)),
+                                 jax.device_put(dpos.astype(np.int32)), jax.device_put(dmask)))
         self.num_variables = n
         self.group_sizes = tuple(sizes)
         self.num_supernodes = S
@@ -702,31 +709,31 @@ class SparseCholesky(AbstractLinearSolver):
                 eye = jnp.eye(C, dtype=buf.dtype)[None]
                 A11 = P[:, :C, :]
                 A11 = A11 + jnp.swapaxes(A11, 1, 2) * (1.0 - eye) + cl.pad[s][:, :, None] * eye
-                L11 = jnp.linalg.cholesky(A11)
-                ld = 2.0 * jnp.sum(jnp.log(jnp.diagonal(L11, axis1=1, axis2=2)))
+                L11 = jax.lax.linalg.cholesky(A11, symmetrize_input=False)
                 if gi.shape[1] > C:
                     L21 = jax.lax.linalg.triangular_solve(L11, P[:, C:, :], left_side=False, lower=True,
                                                           transpose_a=True)
-                    upd = jnp.einsum("qik,qjk->qij", L21, L21).reshape(-1)[usel]
+                    upd = -jnp.einsum("qik,qjk->qij", L21, L21).reshape(-1)[usel]
                     L = jnp.concatenate([L11, L21], 1).reshape(-1)
                 else:
                     upd = jnp.zeros(usel.shape, buf.dtype)
                     L = L11.reshape(-1)
-                return jnp.pad(L, (0, W - L.size)), upd, ld
+                return jnp.pad(L, (0, W - L.size)), upd
             return f
 
         out, ld = [], jnp.zeros((), buf.dtype)
         for ph in self.phases:
             branches = [branch(cl, self._width(ph)) for cl in ph.classes]
 
-            def body(carry, x, branches=branches):
-                buf, ld = carry
+            def body(buf, x, branches=branches):
                 k, s, usel, utgt = x
-                L, upd, d = jax.lax.switch(k, branches, buf, s, usel)
-                return (buf.at[utgt].add(-upd, indices_are_sorted=True), ld + d), L
+                L, upd = jax.lax.switch(k, branches, buf, s, usel)
+                return buf.at[utgt].add(upd, indices_are_sorted=True), L
 
             st = ph.steps
-            (buf, ld), L = jax.lax.scan(body, (buf, ld), (st.cls, st.slot, st.usel, st.utgt))
+            buf, L = jax.lax.scan(body, buf, (st.cls, st.slot, st.usel, st.utgt))
+            d = jnp.take_along_axis(L, ph.dpos, axis=1)
+            ld = ld + 2.0 * jnp.sum(jnp.log(jnp.where(ph.dmask > 0, d, 1.0)))
             out.append(L)
         return tuple(out), ld
 

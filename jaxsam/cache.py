@@ -17,7 +17,7 @@ import pickle
 import re
 from pathlib import Path
 
-__all__ = ["cache_dir", "enable_compilation_cache", "compile_events", "compile_traced"]
+__all__ = ["cache_dir", "enable_compilation_cache", "compile_events", "compile_traced", "cached_analysis"]
 
 _COUNTS = {"compiles": 0, "cache_hits": 0, "cache_misses": 0}
 _LISTENING = False
@@ -179,3 +179,40 @@ def compile_traced(fn, args):
             raise ValueError("compile_traced: called with arguments of another structure")
         return jax.tree.unflatten(out_tree, compiled(*lv))
     return call
+
+
+def cached_analysis(build, problem, tag=()):
+    """``build()`` (a linear solver's symbolic analysis of ``problem``, NumPy, ~1-2 s on the
+    standard files), through a pickle cache under :func:`cache_dir` ``/analysis`` keyed by
+    ``problem``'s structure: its static structure (as :func:`compile_traced` keys it) and the
+    values of its integer and boolean arrays (the factor index arrays, masks), ``tag``, JAX's
+    version and the package sources. Not cached (plain ``build()``) when the cache is off or
+    the problem holds a function or class that is not jaxsam's; a corrupt entry is rebuilt.
+    """
+    import jax
+    import numpy as np
+
+    folder = cache_dir()
+    key = _structure_key(cached_analysis, (problem,)) if folder is not None else None
+    if key is None:
+        return build()
+    h = hashlib.sha256((key + "|" + repr(tag)).encode())
+    for x in jax.tree.leaves(problem):
+        a = np.asarray(x) if hasattr(x, "dtype") else None
+        if a is not None and (a.dtype.kind in "iub"):
+            h.update(f"{a.dtype}{a.shape}".encode())
+            h.update(np.ascontiguousarray(a).tobytes())
+    path = folder / "analysis" / (h.hexdigest() + ".pkl")
+    try:
+        if path.exists():
+            return pickle.loads(path.read_bytes())
+    except Exception:                     # corrupt or incompatible: analyse again
+        pass
+    out = build()
+    try:
+        from .io.atomic import atomic_write
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, pickle.dumps(out))
+    except Exception:
+        pass                              # not cached: not an error
+    return out

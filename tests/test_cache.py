@@ -99,3 +99,35 @@ def test_user_code_is_not_cached(tmp_path, monkeypatch):
     sol = compile_traced(hz.solve, (p, v, solver))(p, v, solver)
     assert float(sol.cost) <= 1e-20
     assert not (tmp_path / "export").exists()
+
+
+def test_analysis_is_reused_and_keyed_by_the_index_arrays(tmp_path, monkeypatch):
+    """cached_analysis: a second request for the same structure loads the analysis (its
+    build is not called) and it equals a fresh one; other index arrays (another graph of the
+    same sizes) are analysed afresh."""
+    import numpy as np
+
+    import jaxsam.horizontal as hz
+    from jaxsam.cache import cached_analysis
+    from jaxsam.horizontal.sparse import SparseCholesky
+    monkeypatch.setenv("JAXSAM_CACHE_DIR", str(tmp_path))
+    p, _ = _chain_problem()
+    calls = []
+
+    def build(problem):
+        calls.append(1)
+        return SparseCholesky(problem, leaf_size=2)
+    a = cached_analysis(lambda: build(p), p, tag="t")
+    b = cached_analysis(lambda: build(p), p, tag="t")
+    assert len(calls) == 1 and len(list((tmp_path / "analysis").iterdir())) == 1
+    assert b.num_steps == a.num_steps and b.nnz == a.nnz
+    for x, y in zip(b.maps + (b.diag_index,), a.maps + (a.diag_index,)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    i = np.array([0, 1, 2, 3, 0])                  # same sizes, other edges: a new analysis
+    z = np.tile([[1.0, 0.0, 0.3]], (5, 1))
+    q = hz.make_problem(6, 0, [hz.between_factors(i, np.array([1, 2, 3, 4, 5]), z)], fixed_poses=[0])
+    cached_analysis(lambda: build(q), q, tag="t")
+    assert len(calls) == 2
+    monkeypatch.setenv("JAXSAM_CACHE_DIR", "off")
+    cached_analysis(lambda: build(p), p, tag="t")
+    assert len(calls) == 3

@@ -105,7 +105,7 @@ def run(args) -> int:
     check_outputs(args.input, args.output, args.batch, args.out_dir, args.json)
     if args.batch:
         graphs = [read_graph(p, args.missing_vertices, args.init) for p in args.batch]
-        solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem)
+        solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem, cache=True)
         print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
               f"{graphs[0].num_points} points each; method {args.method}; compiling one vmapped solve",
               file=sys.stderr, flush=True)
@@ -126,7 +126,7 @@ def run(args) -> int:
         results = files
     else:
         g = read_graph(args.input, args.missing_vertices, args.init)
-        solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem)
+        solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem, cache=True)
         print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
               f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
               file=sys.stderr)

@@ -150,11 +150,22 @@ def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
 
 
 def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None, *,
-                dense: bool = True):
+                dense: bool = True, cache: bool = False):
     """The nonlinear solver for ``method`` (``"gn"`` or ``"lm"``) with ``max_iters`` and the
-    linear solver named ``linear_solver`` (:func:`linear_solver_by_name`) or given as an object."""
+    linear solver named ``linear_solver`` (:func:`linear_solver_by_name`) or given as an object.
+    ``cache``: keep the linear solver's analysis of ``problem`` in
+    :func:`jaxsam.cache.cached_analysis` (the command line does)."""
     from .solver import GaussNewton, LevenbergMarquardt
-    ls = linear_solver_by_name(linear_solver, problem, dense=dense) if isinstance(linear_solver, str) else linear_solver
+    if isinstance(linear_solver, str):
+        def build():
+            return linear_solver_by_name(linear_solver, problem, dense=dense)
+        if cache and problem is not None:
+            from ..cache import cached_analysis
+            ls = cached_analysis(build, problem, tag=("linear_solver_by_name", linear_solver, dense))
+        else:
+            ls = build()
+    else:
+        ls = linear_solver
     if int(max_iters) < 1:
         raise ValueError(f"--max-iters must be >= 1, got {max_iters}")
     if method == "gn":

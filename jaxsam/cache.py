@@ -198,10 +198,10 @@ def cached_analysis(build, problem, tag=()):
         return build()
     h = hashlib.sha256((key + "|" + repr(tag)).encode())
     for x in jax.tree.leaves(problem):
-        a = np.asarray(x) if hasattr(x, "dtype") else None
-        if a is not None and (a.dtype.kind in "iub"):
+        if np.dtype(getattr(x, "dtype", np.float64)).kind in "iub":   # index arrays and masks only
+            a = np.ascontiguousarray(np.asarray(x))
             h.update(f"{a.dtype}{a.shape}".encode())
-            h.update(np.ascontiguousarray(a).tobytes())
+            h.update(a.tobytes())
     path = folder / "analysis" / (h.hexdigest() + ".pkl")
     try:
         if path.exists():

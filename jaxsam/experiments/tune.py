@@ -27,9 +27,10 @@ program an LM solve, the exact-Newton polish, the Laplace terms and their implic
 backward, which reuses the polish's last exact Hessian) ~6 s trace and ~21 s XLA compile;
 the BFGS step, which no longer holds the loss (it is handed the loss and gradient at its
 ``y_eval``), ~2 s; the fit's other 52 steps ~1 s. Warm cache (a second run; the command line
-keeps it in ``$JAXSAM_CACHE_DIR``): 16.5 s CPU (33 s wall, the core shared), mostly tracing. With 10 steps the fit stalled at the start; with
-100 (and :func:`jaxsam.tuning.tune` restarting BFGS after three rejected steps in a row) it
-ends at fitted/true 0.55 / 0.85 / 1.22 / 1.00 / 0.99 (the same iterates as before).
+keeps it in ``$JAXSAM_CACHE_DIR``): 16.5 s CPU (33 s wall, the core shared), mostly tracing.
+With 10 steps the fit stalled at the start; with 100 (and :func:`jaxsam.tuning.tune`
+restarting BFGS after three rejected steps in a row) it ends at fitted/true 0.55 / 0.85 /
+1.22 / 1.00 / 0.99 (the same iterates as before).
 
 Writes ``params.png`` (sigma / true over iterations) and ``metrics.json``.
 """

@@ -383,8 +383,7 @@ class _Steps(eqx.Module):
 class _Phase(eqx.Module):
     classes: tuple    # _Class per padded panel shape used in this phase
     steps: _Steps
-    dpos: jax.Array   # (T, D) positions of the diagonal of L11 in each step's row of L
-    dmask: jax.Array  # (T, D) 1.0 where the position is one (pads: 0)
+    dpos: jax.Array   # (T, D) positions of the diagonal of L11 in each step's row of L (pads: -1)
 
 
 #: Cost model of one scan step (nanoseconds on one CPU core, measured on M3500's factor): a
@@ -621,12 +620,12 @@ class SparseCholesky(AbstractLinearSolver):
             usel, utgt = np.zeros((T, U), np.int64), np.full((T, U), TRASH, np.int64)   # pads: trash, sorted
             vidx = np.full((T, V), n, np.int64)
             D = max(NB[k] * shapes[k][0] for k in ks)
-            dpos, dmask = np.zeros((T, D), np.int64), np.zeros((T, D))
+            dpos = np.full((T, D), -1, np.int64)
             for j, (k, part) in enumerate(steps):
                 C, R = shapes[k]
                 nbk = NB[k]
                 q, i = np.divmod(np.arange(nbk * C), C)     # every panel's diagonal (pads: 1)
-                dpos[j, :nbk * C], dmask[j, :nbk * C] = q * (C + R) * C + i * C + i, 1.0
+                dpos[j, :nbk * C] = q * (C + R) * C + i * C + i
                 gidx = np.full((nbk, C + R, C), ZERO, np.int64)
                 uidx = np.full((nbk, R, R), TRASH, np.int64)
                 colv = np.full((nbk, C), n, np.int64)
@@ -660,7 +659,7 @@ class SparseCholesky(AbstractLinearSolver):
                                    jax.device_put(np.stack(tabs[k]["pad"]))) for k in ks)
             ints = (cls, slot, usel, utgt, vidx)
             phases.append(_Phase(classes, _Steps(*(jax.device_put(x.astype(np.int32)) for x in ints)),
-                                 jax.device_put(dpos.astype(np.int32)), jax.device_put(dmask)))
+                                 jax.device_put(dpos.astype(np.int32))))
         self.num_variables = n
         self.group_sizes = tuple(sizes)
         self.num_supernodes = S
@@ -732,8 +731,8 @@ class SparseCholesky(AbstractLinearSolver):
 
             st = ph.steps
             buf, L = jax.lax.scan(body, buf, (st.cls, st.slot, st.usel, st.utgt))
-            d = jnp.take_along_axis(L, ph.dpos, axis=1)
-            ld = ld + 2.0 * jnp.sum(jnp.log(jnp.where(ph.dmask > 0, d, 1.0)))
+            d = jnp.take_along_axis(L, jnp.maximum(ph.dpos, 0), axis=1)
+            ld = ld + 2.0 * jnp.sum(jnp.log(jnp.where(ph.dpos >= 0, d, 1.0)))
             out.append(L)
         return tuple(out), ld
 

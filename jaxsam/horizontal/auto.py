@@ -22,8 +22,11 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import numpy as np
 
+from .cholmod import CholmodCholesky
+from .cholmod import available as cholmod_available
 from .iterative import BlockJacobiPCG
 from .linear import DenseCholesky
 from .sparse import SparseCholesky
@@ -47,6 +50,8 @@ PCG_ITERATIONS = 600     # effective CG iterations per LM step: benchmarks/READM
                          # Intel 0.75 s / 6 steps, Victoria 45 s / 145 steps (~600), M3500 ~5000
 PCG_ENTRY = 3e-9         # s per Jacobian-block entry per CG iteration (two passes)
 PCG_STEP = 3e-5          # s per CG iteration overhead
+CHOLMOD_STEP = 1e-4      # s per CHOLMOD factor + solve call (callback, CSC wrapping)
+CHOLMOD_ENTRY = 1.2e-7   # s per stored entry of tril(H): M3500 (58k entries) 6.8 ms simplicial, idle
 DENSE_MAX = 4000         # never dense above this many variables (memory, compile)
 
 
@@ -98,11 +103,15 @@ SMALL = 200              # variables: dense, no analysis
 CHAIN_EASY = 5e7         # flops: a chain + Schur step this cheap is taken without the sparse analysis
 
 
-def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense", "chain", "sparse", "pcg")):
+def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense", "chain", "sparse", "pcg"),
+                         host: bool = False):
     """The linear solver with the smallest estimated step time whose memory fits ``max_bytes``.
 
     Shortcuts (no sparse analysis): ``DenseCholesky`` up to ``SMALL`` variables; ChainSchur
     when its step costs at most ``CHAIN_EASY`` flops (two-vehicle C-SAM, Monte Carlo runs).
+    ``host=True`` (the command line) admits :class:`~jaxsam.horizontal.cholmod.CholmodCholesky`
+    (a host callback: not differentiable in ``logdet``, not on accelerators) when
+    ``scikit-sparse`` is installed; it then replaces the pure-JAX sparse and PCG candidates.
     """
     if problem.num_variables <= SMALL and "dense" in candidates:
         return DenseCholesky()
@@ -110,22 +119,30 @@ def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense"
         ls = ChainSchur(problem)
         if 3.0 * ls.num_chain * ls.num_border ** 2 + ls.num_border ** 3 / 3.0 <= CHAIN_EASY:
             return ls
+    if host and jax.default_backend() == "cpu" and cholmod_available():
+        ls = CholmodCholesky(problem)
+        t = CHOLMOD_STEP + CHOLMOD_ENTRY * ls.nnz
+        rest = [c for c in solver_costs(problem, candidates=tuple(x for x in candidates if x in ("dense", "chain")))
+                if c.bytes <= max_bytes]
+        return rest[0].solver if rest and rest[0].seconds < t else ls
     costs = [c for c in solver_costs(problem, candidates=candidates) if c.bytes <= max_bytes]
     if not costs:
         return BlockJacobiPCG()
     return costs[0].solver
 
 
-LINEAR_SOLVERS = ("auto", "dense", "chain", "sparse", "sparse-unrolled", "pcg")
+LINEAR_SOLVERS = ("auto", "dense", "chain", "sparse", "sparse-unrolled", "cholmod", "pcg")
 
 
-def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
+def linear_solver_by_name(name: str, problem=None, *, dense: bool = True, host: bool = False):
     """A linear solver from its command-line name (``LINEAR_SOLVERS``).
 
     ``"auto"`` is :func:`choose_linear_solver` (``dense=False`` leaves dense Cholesky out);
     ``"chain"`` and ``"sparse"`` analyse ``problem``'s structure; ``"sparse-unrolled"`` is
     :class:`~jaxsam.horizontal.sparse.SparseCholesky` with ``schedule="unrolled"`` (a faster
-    step, a much longer compile: for many solves of one structure).
+    step, a much longer compile: for many solves of one structure); ``"cholmod"``
+    :class:`~jaxsam.horizontal.cholmod.CholmodCholesky`; ``host`` is passed to
+    :func:`choose_linear_solver`.
 
     Raises:
         ValueError: an unknown name, or a structured solver asked for without a problem.
@@ -133,7 +150,7 @@ def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
     name = "chain" if name == "structured" else name
     if name not in LINEAR_SOLVERS:
         raise ValueError(f"unknown linear solver {name!r} ({', '.join(LINEAR_SOLVERS)})")
-    if name in ("auto", "chain", "sparse", "sparse-unrolled") and problem is None:
+    if name in ("auto", "chain", "sparse", "sparse-unrolled", "cholmod") and problem is None:
         raise ValueError(f"the {name} linear solver needs the problem (its structure)")
     if name == "dense":
         return DenseCholesky()
@@ -145,23 +162,27 @@ def linear_solver_by_name(name: str, problem=None, *, dense: bool = True):
         return SparseCholesky(problem)
     if name == "sparse-unrolled":
         return SparseCholesky(problem, schedule="unrolled")
+    if name == "cholmod":
+        return CholmodCholesky(problem)
     cands = ("dense", "chain", "sparse", "pcg") if dense else ("chain", "sparse", "pcg")
-    return choose_linear_solver(problem, candidates=cands)
+    return choose_linear_solver(problem, candidates=cands, host=host)
 
 
 def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None, *,
-                dense: bool = True, cache: bool = False):
+                dense: bool = True, cache: bool = False, host: bool = False):
     """The nonlinear solver for ``method`` (``"gn"`` or ``"lm"``) with ``max_iters`` and the
     linear solver named ``linear_solver`` (:func:`linear_solver_by_name`) or given as an object.
     ``cache``: keep the linear solver's analysis of ``problem`` in
-    :func:`jaxsam.cache.cached_analysis` (the command line does)."""
+    :func:`jaxsam.cache.cached_analysis` (the command line does); ``host``: ``"auto"`` may pick
+    the CHOLMOD host-callback solver (:func:`choose_linear_solver`; the command line does)."""
     from .solver import GaussNewton, LevenbergMarquardt
     if isinstance(linear_solver, str):
         def build():
-            return linear_solver_by_name(linear_solver, problem, dense=dense)
+            return linear_solver_by_name(linear_solver, problem, dense=dense, host=host)
         if cache and problem is not None:
             from ..cache import cached_analysis
-            ls = cached_analysis(build, problem, tag=("linear_solver_by_name", linear_solver, dense))
+            tag = ("linear_solver_by_name", linear_solver, dense) + (("host", cholmod_available()) if host else ())
+            ls = cached_analysis(build, problem, tag=tag)
         else:
             ls = build()
     else:

@@ -1,0 +1,146 @@
+"""The CHOLMOD host-callback solver (CholmodCholesky) reproduces the dense Cholesky path."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from test_sparse import _close, _loop_graph, _with_group
+
+from jaxsam.horizontal.cholmod import available
+from jaxsam.horizontal.csam import joint_problem
+from jaxsam.horizontal.linear import DenseCholesky, linearize
+from jaxsam.horizontal.problem import Values, cost, problem_batch_axes, stack_problems
+from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve
+from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
+from jaxsam.tuning.losses import logdet_spd
+
+pytestmark = pytest.mark.skipif(not available(), reason="scikit-sparse (CHOLMOD) not installed")
+DENSE = DenseCholesky()
+
+
+@pytest.fixture(scope="module")
+def csam():
+    from jaxsam.horizontal.cholmod import CholmodCholesky
+
+    sc = Scenario(num_steps=24)
+    layout = make_layout(sc)
+    cps = [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(3)]
+    return sc, cps, CholmodCholesky(cps[0].problem)
+
+
+@pytest.fixture(scope="module")
+def loop():
+    from jaxsam.horizontal.cholmod import CholmodCholesky
+
+    p, v = _loop_graph()
+    return p, v, CholmodCholesky(p)
+
+
+def _system(ls, p, v):
+    return ls.build(p, linearize(p, v))
+
+
+@pytest.mark.parametrize("which", ["loop", "csam"])
+def test_step_solve_logdet_covariance_match_dense(which, csam, loop):
+    p, v, ls = loop if which == "loop" else (csam[1][0].problem, csam[1][0].init, csam[2])
+    rhs = jax.random.normal(jax.random.PRNGKey(3), (p.num_variables,))
+    cols = jnp.array([0, 4, 3 * (p.num_poses - 1) + 2, p.num_variables - 1])
+    blocks = 3 * jnp.array([1, p.num_poses // 2])[:, None] + jnp.arange(3)[None, :]
+
+    @eqx.filter_jit
+    def go(ls):
+        s = _system(ls, p, v)
+        ld = logdet_spd(s.H) if isinstance(ls, DenseCholesky) else ls.logdet(p, s)
+        return (jnp.stack([ls.solve(p, s, d) for d in (0.0, 1e-3, 10.0)]), ls.solve_rhs(p, s, rhs), ld,
+                ls.covariance_columns(p, s, cols), ls.covariance_columns(p, s, blocks.reshape(-1)))
+
+    got, ref = go(ls), go(DENSE)
+    for a, b in zip(got, ref):
+        _close(a, b)
+    fixed = np.asarray(p.free_mask()) == 0
+    assert np.all(np.asarray(got[0])[:, fixed] == 0.0)
+    C = ls.covariance_blocks(p, _system(ls, p, v), blocks)
+    _close(C, np.asarray(got[4]).reshape(p.num_variables, *blocks.shape)[np.asarray(blocks),
+                                                                          np.arange(2)[:, None], :])
+    assert ls.nnz < p.num_variables * (p.num_variables + 1) // 2
+
+
+def test_vmap_over_stacked_batch_matches_dense(csam):
+    _, cps, ls = csam
+    stacked = stack_problems([c.problem for c in cps])
+    poses = jnp.stack([c.init.poses for c in cps])
+    points = jnp.stack([c.init.points for c in cps])
+
+    def one(solver, p, q, l):
+        return solver.solve(p, _system(solver, p, Values(q, l)), 1e-3)
+
+    steps = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(problem_batch_axes(stacked), 0, 0)))(
+        stacked, poses, points)
+    for k, c in enumerate(cps):
+        _close(steps[k], one(DENSE, c.problem, c.init.poses, c.init.points))
+
+
+def test_grad_through_steps_matches_dense_and_logdet_grad_is_refused(csam):
+    """Reverse mode through ``x = H^-1 b`` (custom VJP: one more CHOLMOD solve) equals the
+    dense path's autodiff; the gradient of ``logdet`` raises a clear error."""
+    _, cps, ls = csam
+    p, v = cps[2].problem, cps[2].init
+    w = jax.random.normal(jax.random.PRNGKey(5), (p.num_variables,))
+    gi = max(range(len(p.groups)), key=lambda i: p.groups[i].size)
+    z0, S0 = p.groups[gi].measurement, p.groups[gi].sqrt_info
+
+    def f(solver, z, S):
+        q = _with_group(p, gi, z, S)
+        s = _system(solver, q, v)
+        return jnp.sum(w * solver.solve(q, s, 1e-2)) + jnp.sum(w * solver.solve_rhs(q, s, w))
+
+    gd = jax.jit(jax.grad(lambda z, S: f(DENSE, z, S), argnums=(0, 1)))(z0, S0)
+    gs = jax.jit(jax.grad(lambda z, S: f(ls, z, S), argnums=(0, 1)))(z0, S0)
+    for a, b in zip(gs, gd):
+        assert float(jnp.max(jnp.abs(b))) > 0
+        _close(a, b, 1e-9)
+    with pytest.raises(NotImplementedError, match="logdet is not differentiable"):
+        jax.grad(lambda S: ls.logdet(p, _system(ls, _with_group(p, gi, sqrt_info=S), v)))(S0)
+
+
+def test_lm_solve_and_implicit_gradient_match_dense(loop):
+    p, v, ls = loop
+    lm = dict(rtol=1e-14, atol=1e-14)
+    sd = solve(p, v, LevenbergMarquardt(**lm, linear_solver=DENSE))
+    ss = solve(p, v, LevenbergMarquardt(**lm, linear_solver=ls))
+    assert int(ss.status) == 0 and float(sd.cost) < 0.5 * float(cost(p, v))
+    assert abs(float(ss.cost) - float(sd.cost)) <= 1e-9 * float(sd.cost)
+    np.testing.assert_allclose(ss.values.poses, sd.values.poses, atol=1e-7)
+    pd, _ = marginal_covariances(p, sd.values, poses=[3, 40])
+    ps, _ = marginal_covariances(p, sd.values, poses=[3, 40], linear_solver=ls)
+    _close(ps, pd)
+
+
+def test_singular_system_gives_nan_not_an_exception(loop):
+    p, v, ls = loop
+    s = _system(ls, p, v)
+    bad = s._replace(buf=s.buf.at[ls.diag_index[5]].set(-1.0))
+    assert np.all(np.isnan(np.asarray(jax.jit(lambda b: ls.solve_rhs(p, b, s.g))(bad))))
+
+
+def test_auto_picks_cholmod_only_on_the_host_path():
+    from jaxsam.horizontal.auto import choose_linear_solver, linear_solver_by_name
+    from jaxsam.horizontal.cholmod import CholmodCholesky
+
+    from _graphs import pose_graph
+
+    rng = np.random.default_rng(1)                     # many loop closures: no cheap chain + Schur
+    N = 600
+    t = np.linspace(0, 8 * np.pi, N)
+    truth = np.stack([5 * np.cos(t), 5 * np.sin(t), t + np.pi / 2], 1)
+    ci = rng.integers(0, N - 40, 150)
+    big, bv = pose_graph(truth, np.concatenate([np.arange(N - 1), ci]),
+                         np.concatenate([np.arange(1, N), ci + rng.integers(20, 40, 150)]), rng)
+    assert isinstance(choose_linear_solver(big, host=True), CholmodCholesky)
+    assert not isinstance(choose_linear_solver(big), CholmodCholesky)          # library default: pure JAX
+    small, _ = _loop_graph(N=20)
+    assert isinstance(choose_linear_solver(small, host=True), DenseCholesky)
+    assert isinstance(linear_solver_by_name("cholmod", big), CholmodCholesky)
+    with pytest.raises(ValueError, match="CholmodCholesky: built for"):
+        linear_solver_by_name("cholmod", small).build(big, linearize(big, bv))

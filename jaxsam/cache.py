@@ -127,6 +127,11 @@ def _structure_key(fn, args):
                      str(jax.config.jax_enable_x64), _source_fingerprint()])
 
 
+#: XLA custom-call targets of jaxsam's own (registered by the module that uses them before any
+#: program calling them is built), which ``jax.export`` may serialise.
+OWN_CUSTOM_CALLS = ("jaxsam_cholmod",)
+
+
 def compile_traced(fn, args):
     """``fn(*args)`` (``fn`` not jitted) compiled ahead of time, through a cache of its traced
     program (``jax.export``, under :func:`cache_dir` ``/export``), so a cached rerun of the same
@@ -162,7 +167,11 @@ def compile_traced(fn, args):
             o_leaves, box["tree"] = jax.tree.flatten(out)
             return o_leaves
 
-        exp = jax.export.export(jax.jit(flat))(*leaves)
+        try:
+            safe = [jax.export.DisabledSafetyCheck.custom_call(t) for t in OWN_CUSTOM_CALLS]
+            exp = jax.export.export(jax.jit(flat), disabled_checks=safe)(*leaves)
+        except Exception:                 # not exportable (e.g. a user's custom call): no trace cache
+            return eqx.filter_jit(fn).lower(*args).compile()
         out_tree = box["tree"]
         try:
             from .io.atomic import atomic_write

@@ -1,4 +1,4 @@
-"""The CHOLMOD host-callback solver (CholmodCholesky) reproduces the dense Cholesky path."""
+"""The CHOLMOD custom-call solver (CholmodCholesky) reproduces the dense Cholesky path."""
 
 import equinox as eqx
 import jax
@@ -15,7 +15,7 @@ from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, s
 from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
 from jaxsam.tuning.losses import logdet_spd
 
-pytestmark = pytest.mark.skipif(not available(), reason="scikit-sparse (CHOLMOD) not installed")
+pytestmark = pytest.mark.skipif(not available(), reason="CHOLMOD custom call not built (needs g++ and libsuitesparse-dev)")
 DENSE = DenseCholesky()
 
 
@@ -124,7 +124,7 @@ def test_singular_system_gives_nan_not_an_exception(loop):
     assert np.all(np.isnan(np.asarray(jax.jit(lambda b: ls.solve_rhs(p, b, s.g))(bad))))
 
 
-def test_auto_picks_cholmod_only_on_the_host_path():
+def test_auto_picks_cholmod_only_when_asked():
     from jaxsam.horizontal.auto import choose_linear_solver, linear_solver_by_name
     from jaxsam.horizontal.cholmod import CholmodCholesky
 
@@ -137,10 +137,37 @@ def test_auto_picks_cholmod_only_on_the_host_path():
     ci = rng.integers(0, N - 40, 150)
     big, bv = pose_graph(truth, np.concatenate([np.arange(N - 1), ci]),
                          np.concatenate([np.arange(1, N), ci + rng.integers(20, 40, 150)]), rng)
-    assert isinstance(choose_linear_solver(big, host=True), CholmodCholesky)
+    assert isinstance(choose_linear_solver(big, cholmod=True), CholmodCholesky)
     assert not isinstance(choose_linear_solver(big), CholmodCholesky)          # library default: pure JAX
     small, _ = _loop_graph(N=20)
-    assert isinstance(choose_linear_solver(small, host=True), DenseCholesky)
+    assert isinstance(choose_linear_solver(small, cholmod=True), DenseCholesky)
     assert isinstance(linear_solver_by_name("cholmod", big), CholmodCholesky)
     with pytest.raises(ValueError, match="CholmodCholesky: built for"):
         linear_solver_by_name("cholmod", small).build(big, linearize(big, bv))
+
+
+def test_traced_program_is_cached_and_round_trips(loop, tmp_path, monkeypatch):
+    """A solve through the custom call is exportable: ``jaxsam.cache.compile_traced`` writes its
+    traced program (a cached rerun neither traces nor compiles), and the program read back
+    gives the same step."""
+    from jaxsam.cache import compile_traced
+
+    p, v, ls = loop
+    monkeypatch.setenv("JAXSAM_CACHE_DIR", str(tmp_path))
+    lm = LevenbergMarquardt(max_iters=4, linear_solver=ls)
+    first = compile_traced(solve, (p, v, lm))(p, v, lm)
+    assert len(list((tmp_path / "export").glob("*.jaxexport"))) == 1
+    again = compile_traced(solve, (p, v, lm))(p, v, lm)        # read back from the export cache
+    _close(again.values.poses, first.values.poses, 1e-14)
+    ref = solve(p, v, LevenbergMarquardt(max_iters=4, linear_solver=DENSE))
+    _close(first.values.poses, ref.values.poses, 1e-9)
+
+
+def test_failed_build_leaves_no_library(tmp_path, monkeypatch):
+    from jaxsam.horizontal import cholmod
+
+    monkeypatch.setenv("JAXSAM_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(FileNotFoundError):
+        cholmod._build()
+    assert not list((tmp_path / "ffi").glob("*.so"))

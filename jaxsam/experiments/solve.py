@@ -74,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="linear solver of the step: dense (Cholesky of the normal matrix), "
                         "chain (block-tridiagonal odometry chain + Schur complement of the border), "
                         "sparse (supernodal sparse Cholesky, pure JAX), cholmod (CHOLMOD through "
-                        "scikit-sparse, a host callback), pcg (block-Jacobi conjugate "
+                        "an XLA custom call, CPU), pcg (block-Jacobi conjugate "
                         "gradients); auto (default): a cost model on the file's structure "
                         "(jaxsam.horizontal.choose_linear_solver, with cholmod when installed)")
     parser.add_argument("--missing-vertices", choices=("error", "odometry"), default="error",
@@ -106,7 +106,7 @@ def run(args) -> int:
     check_outputs(args.input, args.output, args.batch, args.out_dir, args.json)
     if args.batch:
         graphs = [read_graph(p, args.missing_vertices, args.init) for p in args.batch]
-        solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem, cache=True, host=True)
+        solver = make_solver(args.method, args.max_iters, args.linear_solver, graphs[0].problem, cache=True, cholmod=True)
         print(f"jaxsam solve: {len(graphs)} files, {graphs[0].num_poses} poses, "
               f"{graphs[0].num_points} points each; method {args.method}; compiling one vmapped solve",
               file=sys.stderr, flush=True)
@@ -127,7 +127,7 @@ def run(args) -> int:
         results = files
     else:
         g = read_graph(args.input, args.missing_vertices, args.init)
-        solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem, cache=True, host=True)
+        solver = make_solver(args.method, args.max_iters, args.linear_solver, g.problem, cache=True, cholmod=True)
         print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
               f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
               file=sys.stderr)

@@ -27,6 +27,7 @@ import numpy as np
 
 from .cholmod import CholmodCholesky
 from .cholmod import available as cholmod_available
+from .cholmod import unavailable_reason as cholmod_unavailable_reason
 from .iterative import BlockJacobiPCG
 from .linear import DenseCholesky
 from .sparse import SparseCholesky
@@ -104,14 +105,15 @@ CHAIN_EASY = 5e7         # flops: a chain + Schur step this cheap is taken witho
 
 
 def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense", "chain", "sparse", "pcg"),
-                         host: bool = False):
+                         cholmod: bool = False):
     """The linear solver with the smallest estimated step time whose memory fits ``max_bytes``.
 
     Shortcuts (no sparse analysis): ``DenseCholesky`` up to ``SMALL`` variables; ChainSchur
     when its step costs at most ``CHAIN_EASY`` flops (two-vehicle C-SAM, Monte Carlo runs).
-    ``host=True`` (the command line) admits :class:`~jaxsam.horizontal.cholmod.CholmodCholesky`
-    (a host callback: not differentiable in ``logdet``, not on accelerators) when
-    ``scikit-sparse`` is installed; it then replaces the pure-JAX sparse and PCG candidates.
+    ``cholmod=True`` (the command line) admits :class:`~jaxsam.horizontal.cholmod.CholmodCholesky`
+    (an XLA custom call: CPU only, not differentiable in ``logdet``) when it can be built
+    (:func:`~jaxsam.horizontal.cholmod.available`); it then replaces the pure-JAX sparse and
+    PCG candidates.
     """
     if problem.num_variables <= SMALL and "dense" in candidates:
         return DenseCholesky()
@@ -119,7 +121,7 @@ def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense"
         ls = ChainSchur(problem)
         if 3.0 * ls.num_chain * ls.num_border ** 2 + ls.num_border ** 3 / 3.0 <= CHAIN_EASY:
             return ls
-    if host and jax.default_backend() == "cpu" and cholmod_available():
+    if cholmod and jax.default_backend() == "cpu" and cholmod_available():
         ls = CholmodCholesky(problem)
         t = CHOLMOD_STEP + CHOLMOD_ENTRY * ls.nnz
         rest = [c for c in solver_costs(problem, candidates=tuple(x for x in candidates if x in ("dense", "chain")))
@@ -134,14 +136,14 @@ def choose_linear_solver(problem, *, max_bytes: float = 4e9, candidates=("dense"
 LINEAR_SOLVERS = ("auto", "dense", "chain", "sparse", "sparse-unrolled", "cholmod", "pcg")
 
 
-def linear_solver_by_name(name: str, problem=None, *, dense: bool = True, host: bool = False):
+def linear_solver_by_name(name: str, problem=None, *, dense: bool = True, cholmod: bool = False):
     """A linear solver from its command-line name (``LINEAR_SOLVERS``).
 
     ``"auto"`` is :func:`choose_linear_solver` (``dense=False`` leaves dense Cholesky out);
     ``"chain"`` and ``"sparse"`` analyse ``problem``'s structure; ``"sparse-unrolled"`` is
     :class:`~jaxsam.horizontal.sparse.SparseCholesky` with ``schedule="unrolled"`` (a faster
     step, a much longer compile: for many solves of one structure); ``"cholmod"``
-    :class:`~jaxsam.horizontal.cholmod.CholmodCholesky`; ``host`` is passed to
+    :class:`~jaxsam.horizontal.cholmod.CholmodCholesky`; ``cholmod`` is passed to
     :func:`choose_linear_solver`.
 
     Raises:
@@ -165,28 +167,30 @@ def linear_solver_by_name(name: str, problem=None, *, dense: bool = True, host: 
     if name == "cholmod":
         return CholmodCholesky(problem)
     cands = ("dense", "chain", "sparse", "pcg") if dense else ("chain", "sparse", "pcg")
-    return choose_linear_solver(problem, candidates=cands, host=host)
+    return choose_linear_solver(problem, candidates=cands, cholmod=cholmod)
 
 
 def make_solver(method: str = "lm", max_iters: int = 100, linear_solver="auto", problem=None, *,
-                dense: bool = True, cache: bool = False, host: bool = False):
+                dense: bool = True, cache: bool = False, cholmod: bool = False):
     """The nonlinear solver for ``method`` (``"gn"`` or ``"lm"``) with ``max_iters`` and the
     linear solver named ``linear_solver`` (:func:`linear_solver_by_name`) or given as an object.
     ``cache``: keep the linear solver's analysis of ``problem`` in
-    :func:`jaxsam.cache.cached_analysis` (the command line does); ``host``: ``"auto"`` may pick
-    the CHOLMOD host-callback solver (:func:`choose_linear_solver`; the command line does)."""
+    :func:`jaxsam.cache.cached_analysis` (the command line does); ``cholmod``: ``"auto"`` may pick
+    the CHOLMOD custom-call solver (:func:`choose_linear_solver`; the command line does)."""
     from .solver import GaussNewton, LevenbergMarquardt
     if isinstance(linear_solver, str):
         def build():
-            return linear_solver_by_name(linear_solver, problem, dense=dense, host=host)
+            return linear_solver_by_name(linear_solver, problem, dense=dense, cholmod=cholmod)
         if cache and problem is not None:
             from ..cache import cached_analysis
-            tag = ("linear_solver_by_name", linear_solver, dense) + (("host", cholmod_available()) if host else ())
+            tag = ("linear_solver_by_name", linear_solver, dense) + (("cholmod", cholmod_available()) if cholmod else ())
             ls = cached_analysis(build, problem, tag=tag)
         else:
             ls = build()
     else:
         ls = linear_solver
+    if isinstance(ls, CholmodCholesky) and not cholmod_available():   # registers the custom call
+        raise RuntimeError(f"CholmodCholesky: {cholmod_unavailable_reason()}")
     if int(max_iters) < 1:
         raise ValueError(f"--max-iters must be >= 1, got {max_iters}")
     if method == "gn":

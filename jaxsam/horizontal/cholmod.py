@@ -1,36 +1,44 @@
-"""Sparse direct solve through CHOLMOD (SuiteSparse) on the host: the fastest CPU step.
+"""Sparse direct solve through CHOLMOD (SuiteSparse) as an XLA custom call: the fastest CPU step.
 
 :class:`CholmodCholesky` keeps the normal matrix as the data array of the lower triangle of
-``H`` in compressed-column (CSC) storage, assembled in JAX by the same precomputed scatter
-maps as :class:`~jaxsam.horizontal.sparse.SparseCholesky`. Each factorisation is a
-``jax.pure_callback`` into CHOLMOD (via ``scikit-sparse``): the fill-reducing ordering and
-symbolic analysis (AMD) are computed once per structure, each call is a numeric
-refactorisation (``cholesky_inplace``) and the solves.
+``H`` in compressed-column (CSC) storage, assembled in JAX by precomputed scatter maps as
+:class:`~jaxsam.horizontal.sparse.SparseCholesky` does. Each factorisation is one XLA FFI
+custom call, ``jaxsam_cholmod`` (``_cholmod_ffi.cc``, 150 lines of C++ against CHOLMOD): the
+AMD ordering and symbolic analysis are computed once per pattern in the process, each call is
+a numeric refactorisation (simplicial ``LDL^T``) and the solves.
 
 Why beside the pure-JAX :class:`~jaxsam.horizontal.sparse.SparseCholesky`: on M3500 (10,500
-scalars) CHOLMOD's AMD ordering gives ``nnz(L)`` 190k against the nested dissection's 455k,
-and its simplicial numeric factorisation takes ~7 ms against ~30 ms for the scan schedule
-(benchmarks/README.md, ninth session). What it gives up:
+scalars) AMD stores ``nnz(L)`` 190k against the nested dissection's 455k, and CHOLMOD's
+numeric factorisation takes ~7 ms against ~30 ms for the scan schedule (benchmarks/README.md,
+ninth session). Why a custom call and not a ``jax.pure_callback``: an executable with a
+Python callback is never written to JAX's persistent compilation cache (a rerun recompiles,
+2.3 s on M3500); a named FFI target is, like LAPACK's. What it gives up:
 
-- host only (CPU); under ``vmap`` the problems are factored one after another
+- CPU only; under ``vmap`` the problems are factored one after another
   (``vmap_method="sequential"``);
 - reverse-mode derivatives of solves (``solve``, ``solve_rhs``, covariances) are exact, by a
-  custom VJP of ``x = H^-1 b`` (one more solve); ``logdet`` is not differentiable here
-  (its gradient needs the selected inverse): use ``SparseCholesky`` or ``DenseCholesky``
-  for Laplace losses; forward mode (``jax.jvp``) is not available;
-- an executable holding a host callback is not written to JAX's persistent compilation
-  cache, so every process compiles the loop (short: no factorisation kernels).
+  custom VJP of ``x = H^-1 b`` (one more solve); ``logdet`` is not differentiable here (its
+  gradient needs the selected inverse): use ``SparseCholesky`` or ``DenseCholesky`` for
+  Laplace losses; forward mode (``jax.jvp``) is not available.
 
-A matrix that is not positive definite (an undamped step on a singular system) gives NaN,
-as dense Cholesky does, which the LM loop rejects.
+A matrix that is not positive definite (an undamped step on a singular system) gives NaN, as
+dense Cholesky does, which the LM loop rejects.
 
-Requires ``scikit-sparse`` (``pip install 'jaxsam[cholmod]'``; it builds against the system
-SuiteSparse, e.g. Debian's ``libsuitesparse-dev``). :func:`available` tells.
+The shared library is compiled at first use with the system C++ compiler against the system
+SuiteSparse (Debian: ``apt install g++ libsuitesparse-dev``) into
+``$JAXSAM_CACHE_DIR/ffi`` (else a temporary folder) and loaded with ``ctypes``;
+:func:`available` tells whether that worked (the reason: :func:`unavailable_reason`).
 """
 
 from __future__ import annotations
 
+import ctypes
 import hashlib
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
 
 import equinox as eqx
 import jax
@@ -41,120 +49,118 @@ from .linear import AbstractLinearSolver, Linearization, scatter_normal_equation
 from .sparse import SparseSystem
 from .structured import _group_columns
 
-__all__ = ["CholmodCholesky", "available"]
+__all__ = ["CholmodCholesky", "available", "unavailable_reason"]
+
+_TARGET = "jaxsam_cholmod"
+_SOURCE = Path(__file__).with_name("_cholmod_ffi.cc")
+_STATE: dict = {}        # "ok": bool, "why": str, "lib": the loaded library
+
+
+def _library_folder() -> Path:
+    from ..cache import cache_dir
+
+    base = cache_dir()
+    return (base / "ffi") if base is not None else Path(tempfile.gettempdir()) / f"jaxsam-ffi-{os.getuid()}"
+
+
+def _build() -> Path:
+    """Compile ``_cholmod_ffi.cc`` (once per source, JAX version and Python) into a shared library."""
+    inc = jax.ffi.include_dir()
+    src = _SOURCE.read_bytes()
+    tag = hashlib.sha256(src + jax.__version__.encode() + inc.encode() + sys.version.encode()).hexdigest()[:16]
+    out = _library_folder() / f"jaxsam_cholmod_{tag}.so"
+    if out.exists():
+        return out
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
+    os.close(fd)
+    cxx = os.environ.get("CXX", "g++")
+    cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", f"-I{inc}", "-I/usr/include/suitesparse",
+           str(_SOURCE), "-o", tmp, "-lcholmod"]
+    try:
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        if r.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed: {r.stderr.strip()[-600:]}")
+        os.replace(tmp, out)          # atomic: a half-written library is never loaded
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
+
+
+def _load() -> bool:
+    if "ok" in _STATE:
+        return _STATE["ok"]
+    try:
+        if jax.default_backend() != "cpu":
+            raise RuntimeError(f"CHOLMOD runs on the CPU; the default backend is {jax.default_backend()}")
+        lib = ctypes.cdll.LoadLibrary(str(_build()))
+        jax.ffi.register_ffi_target(_TARGET, jax.ffi.pycapsule(lib.JaxsamCholmod), platform="cpu")
+        _STATE.update(ok=True, why="", lib=lib)
+    except Exception as e:           # no compiler, no SuiteSparse headers, another backend
+        _STATE.update(ok=False, why=f"{type(e).__name__}: {e}")
+    return _STATE["ok"]
 
 
 def available() -> bool:
-    """Whether ``scikit-sparse`` (CHOLMOD) can be imported."""
-    try:
-        import sksparse.cholmod  # noqa: F401
-    except Exception:   # ImportError, or a build against another SuiteSparse
-        return False
-    return True
+    """Whether the CHOLMOD custom call could be built and registered (CPU, g++, SuiteSparse)."""
+    return _load()
 
 
-class _Pattern:
-    """The CSC pattern of ``tril(H)`` (host side): hashable by content, so it can be a static
-    field, and picklable (the CHOLMOD symbolic factor is rebuilt on first use)."""
-
-    def __init__(self, n, indptr, indices):
-        self.n, self.indptr, self.indices = int(n), indptr.astype(np.int32), indices.astype(np.int32)
-        h = hashlib.sha1(np.int64(n).tobytes())
-        h.update(self.indptr.tobytes())
-        h.update(self.indices.tobytes())
-        self.key = h.hexdigest()
-
-    def __hash__(self):
-        return hash(self.key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Pattern) and other.key == self.key
-
-    def __getstate__(self):
-        return {"n": self.n, "indptr": self.indptr, "indices": self.indices, "key": self.key}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
+def unavailable_reason() -> str:
+    """Why :func:`available` is false (``""`` when it is true)."""
+    _load()
+    return _STATE["why"]
 
 
-_SYMBOLIC: dict = {}     # pattern key -> CHOLMOD Factor (symbolic analysis, refactored in place)
+def _call(box, data, rhs):
+    """``(H^-1 rhs, log det H)`` by the custom call; ``H`` is ``data`` on ``box``'s pattern."""
+    dt = rhs.dtype
+    out = (jax.ShapeDtypeStruct(rhs.shape, jnp.float64), jax.ShapeDtypeStruct((), jnp.float64))
+    x, ld = jax.ffi.ffi_call(_TARGET, out, vmap_method="sequential")(
+        data.astype(jnp.float64), rhs.astype(jnp.float64), box.indptr, box.indices)
+    return x.astype(dt), ld.astype(dt)
 
 
-def _factor(pat: _Pattern, data):
-    """CHOLMOD numeric factorisation of the matrix ``data`` on ``pat``: ``(Factor, log det)``,
-    ``None`` if it is not positive definite."""
-    import scipy.sparse as sp
-    from sksparse.cholmod import CholmodNotPositiveDefiniteError, analyze
+class _Pattern(eqx.Module):
+    """The CSC pattern of ``tril(H)`` (``indices``: each stored entry's row) and each stored
+    entry's column (for the VJP)."""
 
-    A = sp.csc_matrix((np.asarray(data[:-1], np.float64), pat.indices, pat.indptr), (pat.n, pat.n))
-    F = _SYMBOLIC.get(pat.key)
-    if F is None:
-        F = _SYMBOLIC[pat.key] = analyze(A, mode="simplicial", ordering_method="amd")
-    if not np.all(np.isfinite(A.data)):
-        return None
-    try:
-        F.cholesky_inplace(A)
-    except CholmodNotPositiveDefiniteError:
-        return None
-    with np.errstate(all="ignore"):
-        ld = F.logdet()              # simplicial LDL^T: sum log D, not finite unless D > 0
-    return (F, ld) if np.isfinite(ld) else None
-
-
-def _host_solve(pat):
-    def f(data, rhs):
-        Fl = _factor(pat, data)
-        if Fl is None:               # not positive definite: NaN, as dense Cholesky gives
-            return np.full(rhs.shape, np.nan, rhs.dtype), np.asarray(np.nan, rhs.dtype)
-        x = Fl[0](np.asarray(rhs, np.float64))
-        return np.asarray(x, rhs.dtype).reshape(rhs.shape), np.asarray(Fl[1], rhs.dtype)
-    return f
-
-
-def _callback(pat, data, rhs):
-    out = (jax.ShapeDtypeStruct(rhs.shape, rhs.dtype), jax.ShapeDtypeStruct((), rhs.dtype))
-    return jax.pure_callback(_host_solve(pat), out, data, rhs, vmap_method="sequential")
+    indptr: jax.Array
+    indices: jax.Array
+    cols: jax.Array
 
 
 @jax.custom_vjp
-def _solve(pat_box, data, rhs):
-    return _callback(pat_box.pat, data, rhs)[0]
+def _solve(box, data, rhs):
+    return _call(box, data, rhs)[0]
 
 
-def _solve_fwd(pat_box, data, rhs):
-    x = _callback(pat_box.pat, data, rhs)[0]
-    return x, (pat_box, data, x)
+def _solve_fwd(box, data, rhs):
+    x = _call(box, data, rhs)[0]
+    return x, (box, data, x)
 
 
 def _solve_bwd(res, xbar):
-    pat_box, data, x = res
-    lam = _callback(pat_box.pat, data, xbar)[0]          # H^-1 xbar (H symmetric)
-    rows, cols = pat_box.rows, pat_box.cols              # (nnz,) each stored entry (a, b), a >= b
+    box, data, x = res
+    lam = _call(box, data, xbar)[0]                       # H^-1 xbar (H symmetric)
     lx = lam.reshape(lam.shape[0], -1)
     xx = x.reshape(x.shape[0], -1)
-    off = jnp.sum(lx[rows] * xx[cols] + lx[cols] * xx[rows], axis=1)
-    dd = jnp.where(rows == cols, 0.5 * off, off)
+    off = jnp.sum(lx[box.indices] * xx[box.cols] + lx[box.cols] * xx[box.indices], axis=1)
+    dd = jnp.where(box.indices == box.cols, 0.5 * off, off)   # d/dH_ab of b^T H^-1 ... over tril entries
     return None, -jnp.concatenate([dd, jnp.zeros((1,), dd.dtype)]), lam
 
 
 _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
-class _PatBox(eqx.Module):
-    """The pattern (static) and its row / column of each stored entry (arrays, for the VJP)."""
-
-    pat: _Pattern = eqx.field(static=True)
-    rows: jax.Array
-    cols: jax.Array
-
-
 @jax.custom_vjp
-def _logdet(pat_box, data):
-    return _callback(pat_box.pat, data, jnp.zeros((pat_box.pat.n,), data.dtype))[1]
+def _logdet(box, data):
+    return _call(box, data, jnp.zeros((box.indptr.shape[0] - 1,), data.dtype))[1]
 
 
-def _logdet_fwd(pat_box, data):
-    return _logdet(pat_box, data), None
+def _logdet_fwd(box, data):
+    return _logdet(box, data), None
 
 
 def _logdet_bwd(res, g):
@@ -166,31 +172,33 @@ _logdet.defvjp(_logdet_fwd, _logdet_bwd)
 
 
 class CholmodCholesky(AbstractLinearSolver):
-    """Sparse Cholesky of the normal equations by CHOLMOD (host callback; see the module).
+    """Sparse Cholesky of the normal equations by CHOLMOD (an XLA custom call; see the module).
 
     Build once per problem structure: ``CholmodCholesky(problem)`` (NumPy: the pattern of
     ``tril(H)`` and the scatter maps; CHOLMOD's AMD analysis runs on the first
-    factorisation). Fixed variables as in :class:`~jaxsam.horizontal.linear.DenseCholesky`.
+    factorisation, once per process). The pattern is an input of the compiled code, not a
+    constant. Fixed variables as in :class:`~jaxsam.horizontal.linear.DenseCholesky`.
 
     Attributes:
         num_variables: ``n``; nnz: stored entries of ``tril(H)``.
 
     Raises:
-        ImportError: ``scikit-sparse`` is not installed (:func:`available`).
+        RuntimeError: the custom call could not be built (:func:`unavailable_reason`).
     """
 
     num_variables: int = eqx.field(static=True)
     group_sizes: tuple = eqx.field(static=True)
     nnz: int = eqx.field(static=True)
-    box: _PatBox
+    box: _Pattern
     maps: tuple            # per group (k, D, D) int32: data index of each J^T J entry (upper: trash)
     gcols: tuple           # per group (k, D) int32: flat variable columns
     diag_index: jax.Array  # (n,) data index of each variable's diagonal
 
     def __init__(self, problem):
         if not available():
-            raise ImportError("CholmodCholesky needs scikit-sparse (pip install 'jaxsam[cholmod]', "
-                              "with SuiteSparse's headers installed, e.g. apt install libsuitesparse-dev)")
+            raise RuntimeError("CholmodCholesky: the CHOLMOD custom call is not available (it needs the CPU "
+                               "backend, g++ and SuiteSparse's headers, e.g. apt install libsuitesparse-dev): "
+                               + unavailable_reason())
         n = problem.num_variables
         gcols = [_group_columns(problem, g).astype(np.int64) for g in problem.groups]
         a_all, b_all = [np.arange(n)], [np.arange(n)]      # the diagonal is always stored
@@ -218,9 +226,8 @@ class CholmodCholesky(AbstractLinearSolver):
             B = np.broadcast_to(c[:, None, :], A.shape)
             maps.append(jax.device_put(target(A, B).astype(np.int32)))
             sizes.append((g.kind, c.shape[0]))
-        pat = _Pattern(n, indptr, rows)
         self.num_variables, self.group_sizes, self.nnz = n, tuple(sizes), int(nnz)
-        self.box = _PatBox(pat, jax.device_put(rows.astype(np.int32)), jax.device_put(cols.astype(np.int32)))
+        self.box = _Pattern(*(jax.device_put(a.astype(np.int32)) for a in (indptr, rows, cols)))
         self.maps = tuple(maps)
         self.gcols = tuple(jax.device_put(c.astype(np.int32)) for c in gcols)
         self.diag_index = jax.device_put(target(np.arange(n), np.arange(n)).astype(np.int32))

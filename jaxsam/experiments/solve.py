@@ -37,6 +37,8 @@ from pathlib import Path
 from ..datasets.g2o import (ChunkProgress, check_outputs, read_graph, solution_report as _result,  # noqa: F401
                              solve_chunked, solve_graph, solve_graphs, structure_difference)
 from ..horizontal.auto import LINEAR_SOLVERS, make_solver  # noqa: F401  (re-exported)
+from ..horizontal.bucket import pad_problem, unpad_values
+from ..horizontal.cholmod import CholmodCholesky
 from ..io.report import write_metrics
 
 __all__ = ["add_arguments", "run", "solve_graph", "solve_graphs", "solve_chunked",
@@ -131,11 +133,22 @@ def run(args) -> int:
         print(f"jaxsam solve: {g.path}: {g.num_poses} poses, {g.num_points} points, "
               f"{sum(x.size for x in g.problem.groups)} edges; method {args.method}",
               file=sys.stderr)
-        sol, compile_s, solve_s = solve_chunked(g.problem, g.values, solver, args.chunk_iters,
+        problem, values, bucket = g.problem, g.values, None
+        if isinstance(solver.linear_solver, CholmodCholesky):
+            # shapes rounded up to buckets: files of similar size share one compiled solve
+            problem, values = pad_problem(g.problem, g.values)
+            solver = make_solver(args.method, args.max_iters, CholmodCholesky(problem, bucket=True))
+            bucket = {"variables": list(problem.layout.counts), "factors": [x.size for x in problem.groups],
+                      "stored_entries": solver.linear_solver.nnz}
+        sol, compile_s, solve_s = solve_chunked(problem, values, solver, args.chunk_iters,
                                                 progress=ChunkProgress())
+        if bucket is not None:
+            sol = sol._replace(values=unpad_values(g.problem, sol.values))
         report = {"file": g.path, "method": args.method,
                   "linear_solver": type(solver.linear_solver).__name__,
                   **_result(sol), "compile_s": compile_s, "solve_s": solve_s}
+        if bucket is not None:
+            report["bucket"] = bucket
         if args.output and (report["converged"] or args.write_unconverged):
             write_g2o(args.output, g, sol.values)
             report["output"] = args.output

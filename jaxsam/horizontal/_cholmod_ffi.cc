@@ -1,9 +1,10 @@
 // jaxsam: CHOLMOD sparse Cholesky as an XLA FFI custom call (CPU).
 //
 // jaxsam_cholmod(data, rhs, indptr, indices) -> (x, logdet)
-//   data:    f64[nnz + 1]  the lower triangle of a symmetric matrix H in CSC order (last: unused)
+//   data:    f64[>= nnz]  the lower triangle of a symmetric matrix H in CSC order (nnz = indptr[n];
+//            entries after it are ignored: padding)
 //   rhs:     f64[n, m] or f64[n]  (row-major)
-//   indptr:  s32[n + 1], indices: s32[nnz]  the CSC pattern of tril(H)
+//   indptr:  s32[n + 1], indices: s32[>= nnz]  the CSC pattern of tril(H)
 //   x = H^-1 rhs, logdet = log det H; both NaN when H is not positive definite.
 //
 // The AMD ordering and symbolic analysis are computed once per pattern (a hash of indptr and
@@ -86,10 +87,14 @@ ffi::Error CholmodImpl(ffi::Buffer<ffi::F64> data, ffi::Buffer<ffi::F64> rhs,
                        ffi::Buffer<ffi::S32> indptr, ffi::Buffer<ffi::S32> indices,
                        ffi::ResultBuffer<ffi::F64> x, ffi::ResultBuffer<ffi::F64> logdet) {
   const int64_t n = static_cast<int64_t>(indptr.element_count()) - 1;
-  const int64_t nnz = static_cast<int64_t>(indices.element_count());
   const int64_t total = static_cast<int64_t>(rhs.element_count());
-  if (n < 1 || total % n != 0 || static_cast<int64_t>(data.element_count()) < nnz)
+  if (n < 1 || total % n != 0)
     return ffi::Error(ffi::ErrorCode::kInvalidArgument, "jaxsam_cholmod: inconsistent shapes");
+  // the stored entries are indptr[n]; indices and data may be longer (padded to a bucket)
+  const int64_t nnz = static_cast<int64_t>(indptr.typed_data()[n]);
+  if (nnz < 0 || nnz > static_cast<int64_t>(indices.element_count()) ||
+      nnz > static_cast<int64_t>(data.element_count()))
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument, "jaxsam_cholmod: indptr[n] exceeds the entries given");
   const int64_t m = total / n;
   double* out = x->typed_data();
   double* ld = logdet->typed_data();

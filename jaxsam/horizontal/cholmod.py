@@ -179,8 +179,14 @@ class CholmodCholesky(AbstractLinearSolver):
     factorisation, once per process). The pattern is an input of the compiled code, not a
     constant. Fixed variables as in :class:`~jaxsam.horizontal.linear.DenseCholesky`.
 
+    Args:
+        problem: the structure to analyse.
+        bucket: round the stored entries up to :func:`~jaxsam.horizontal.bucket.bucket_size`
+            (with :func:`~jaxsam.horizontal.bucket.pad_problem`: similar problems share one
+            compiled solve).
+
     Attributes:
-        num_variables: ``n``; nnz: stored entries of ``tril(H)``.
+        num_variables: ``n``; nnz: stored entries of ``tril(H)`` (with ``bucket``, padded).
 
     Raises:
         RuntimeError: the custom call could not be built (:func:`unavailable_reason`).
@@ -194,7 +200,7 @@ class CholmodCholesky(AbstractLinearSolver):
     gcols: tuple           # per group (k, D) int32: flat variable columns
     diag_index: jax.Array  # (n,) data index of each variable's diagonal
 
-    def __init__(self, problem):
+    def __init__(self, problem, *, bucket: bool = False):
         if not available():
             raise RuntimeError("CholmodCholesky: the CHOLMOD custom call is not available (it needs the CPU "
                                "backend, g++ and SuiteSparse's headers, e.g. apt install libsuitesparse-dev): "
@@ -213,6 +219,12 @@ class CholmodCholesky(AbstractLinearSolver):
         rows, cols = keys % n, keys // n
         indptr = np.concatenate([[0], np.cumsum(np.bincount(cols, minlength=n))])
         nnz = keys.size
+        if bucket:      # stored entries rounded up (padding ignored by the custom call): one shape
+            from .bucket import bucket_size
+            nnz = bucket_size(nnz)
+        pad = nnz - keys.size
+        rows = np.concatenate([rows, np.zeros(pad, rows.dtype)])
+        cols = np.concatenate([cols, np.zeros(pad, cols.dtype)])
         TRASH = nnz
 
         def target(a, b):

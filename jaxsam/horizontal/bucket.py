@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import math
 
-import jax.numpy as jnp
 import numpy as np
 
 from .factors import FactorGroup
@@ -52,11 +51,12 @@ def bucket_size(k: int, minimum: int = 8) -> int:
 
 
 def _pad_rows(x, k):
-    """``x`` ``(n, ...)`` padded to ``k`` rows by repeating its first row."""
-    x = jnp.asarray(x)
+    """``x`` ``(n, ...)`` padded to ``k`` rows by repeating its first row (NumPy: no eager
+    JAX ops, which would each compile for every new shape)."""
+    x = np.asarray(x)
     if x.shape[0] == k:
         return x
-    return jnp.concatenate([x, jnp.broadcast_to(x[:1], (k - x.shape[0],) + x.shape[1:])], 0)
+    return np.concatenate([x, np.broadcast_to(x[:1], (k - x.shape[0],) + x.shape[1:])], 0)
 
 
 def pad_problem(problem: Problem, values: Values):
@@ -67,7 +67,7 @@ def pad_problem(problem: Problem, values: Values):
     lay = problem.layout
     counts = tuple(bucket_size(c) for c in lay.counts)
     layout = type(lay)(lay.types, counts)
-    fixed = tuple(jnp.concatenate([jnp.asarray(f, bool), jnp.ones((c - np.shape(f)[0],), bool)])
+    fixed = tuple(np.concatenate([np.asarray(f, bool), np.ones((c - np.shape(f)[0],), bool)])
                   for f, c in zip(problem.fixed, counts))
     groups = []
     for g in problem.groups:
@@ -75,14 +75,15 @@ def pad_problem(problem: Problem, values: Values):
             groups.append(g)
             continue
         k = bucket_size(g.size)
-        w = jnp.concatenate([jnp.asarray(g.weight), jnp.zeros((k - g.size,), jnp.asarray(g.weight).dtype)])
+        w = np.asarray(g.weight)
+        w = np.concatenate([w, np.zeros((k - g.size,), w.dtype)])
         groups.append(FactorGroup(g.kind, tuple(_pad_rows(i, k) for i in g.indices), _pad_rows(g.measurement, k),
                                   _pad_rows(g.sqrt_info, k), w, g.robust))
     padded = Problem(groups, layout=layout, fixed=fixed)   # no gauge_note: a static text naming sizes
     vals = {}
     for t, c in zip(lay.types, counts):
-        v = jnp.asarray(values[t])
-        vals[t.name] = _pad_rows(v, c) if v.shape[0] else jnp.zeros((c,) + v.shape[1:], v.dtype)
+        v = np.asarray(values[t])
+        vals[t.name] = _pad_rows(v, c) if v.shape[0] else np.zeros((c,) + v.shape[1:], v.dtype)
     names = [t.name for t in lay.types]
     extra = {n: vals[n] for n in names[2:]}
     return padded, Values(vals[names[0]], vals[names[1]], extra)

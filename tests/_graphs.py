@@ -38,3 +38,36 @@ def xy_observations(truth, marks, every: int, rng, sigma: float = 0.1):
         for k, m in enumerate(marks):
             if (i + k) % every == 0:
                 yield i, k, body_point(truth[i], m) + rng.normal(0, sigma, 2)
+
+
+def csam_trials(num_steps=24, trials=3):
+    """``(scenario, layout, [joint C-SAM problems])``: ``trials`` simulated two-vehicle runs of
+    one structure (the fixtures of the structured, sparse and CHOLMOD solver tests)."""
+    import jax
+
+    from jaxsam.horizontal.csam import joint_problem
+    from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
+
+    sc = Scenario(num_steps=num_steps)
+    layout = make_layout(sc)
+    return sc, layout, [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(trials)]
+
+
+def vmap_steps(ls, cps, damping=1e-3):
+    """Steps of ``ls`` on the stacked problems of ``cps`` in one ``vmap``, and the same steps
+    by dense Cholesky one problem at a time: ``(batched, [dense])``."""
+    import jax
+
+    from jaxsam.horizontal.linear import DenseCholesky, linearize
+    from jaxsam.horizontal.problem import problem_batch_axes, stack_problems
+
+    stacked = stack_problems([c.problem for c in cps])
+    poses = jnp.stack([c.init.poses for c in cps])
+    points = jnp.stack([c.init.points for c in cps])
+
+    def one(solver, p, q, l):
+        return solver.solve(p, solver.build(p, linearize(p, Values(q, l))), damping)
+
+    steps = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(problem_batch_axes(stacked), 0, 0)))(
+        stacked, poses, points)
+    return steps, [one(DenseCholesky(), c.problem, c.init.poses, c.init.points) for c in cps]

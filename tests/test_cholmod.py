@@ -5,14 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from _graphs import csam_trials, vmap_steps
 from test_sparse import _close, _loop_graph, _with_group
 
 from jaxsam.horizontal.cholmod import available
-from jaxsam.horizontal.csam import joint_problem
 from jaxsam.horizontal.linear import DenseCholesky, linearize
-from jaxsam.horizontal.problem import Values, cost, problem_batch_axes, stack_problems
+from jaxsam.horizontal.problem import cost
 from jaxsam.horizontal.solver import LevenbergMarquardt, marginal_covariances, solve
-from jaxsam.simulation.two_vehicles import Scenario, make_layout, simulate
 from jaxsam.tuning.losses import logdet_spd
 
 pytestmark = pytest.mark.skipif(not available(), reason="CHOLMOD custom call not built (needs g++ and libsuitesparse-dev)")
@@ -23,9 +22,7 @@ DENSE = DenseCholesky()
 def csam():
     from jaxsam.horizontal.cholmod import CholmodCholesky
 
-    sc = Scenario(num_steps=24)
-    layout = make_layout(sc)
-    cps = [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(3)]
+    sc, _, cps = csam_trials()
     return sc, cps, CholmodCholesky(cps[0].problem)
 
 
@@ -68,17 +65,9 @@ def test_step_solve_logdet_covariance_match_dense(which, csam, loop):
 
 def test_vmap_over_stacked_batch_matches_dense(csam):
     _, cps, ls = csam
-    stacked = stack_problems([c.problem for c in cps])
-    poses = jnp.stack([c.init.poses for c in cps])
-    points = jnp.stack([c.init.points for c in cps])
-
-    def one(solver, p, q, l):
-        return solver.solve(p, _system(solver, p, Values(q, l)), 1e-3)
-
-    steps = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(problem_batch_axes(stacked), 0, 0)))(
-        stacked, poses, points)
-    for k, c in enumerate(cps):
-        _close(steps[k], one(DENSE, c.problem, c.init.poses, c.init.points))
+    steps, dense = vmap_steps(ls, cps)
+    for k, d in enumerate(dense):
+        _close(steps[k], d)
 
 
 def test_grad_through_steps_matches_dense_and_logdet_grad_is_refused(csam):

@@ -472,13 +472,16 @@ def lm_solver(linear: str, problem=None):
 
     ``auto``: the chain + Schur solver (a robot's own SAM: one chain, a border of landmarks)
     unless its border Schur complement is expensive, as with the rendezvous of five robots,
-    then matrix-free PCG (:func:`jaxsam.horizontal.auto.make_solver` without dense Cholesky).
+    then CHOLMOD where its custom call can be built, else the cost model's sparse or PCG
+    choice (:func:`jaxsam.horizontal.auto.make_solver` without dense Cholesky). The joint
+    C-SAM solve of data set 6 (one run, load ~2.5): 1.93 s with CHOLMOD against 3.66 s, the
+    same ATE.
     """
     from ..horizontal.auto import LINEAR_SOLVERS, make_solver
 
     if linear not in LINEAR_SOLVERS:
         raise ValueError(f"mrclam: unknown linear solver {linear!r} ({', '.join(LINEAR_SOLVERS)})")
-    return make_solver("lm", 60, linear, problem, dense=False)
+    return make_solver("lm", 60, linear, problem, dense=False, cholmod=True)
 
 
 def _padded(tp, pad):

@@ -45,7 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linear import AbstractLinearSolver, Linearization, scatter_normal_equations
+from .linear import AbstractLinearSolver, Linearization, check_structure, scatter_normal_equations
 from .sparse import SparseSystem
 from .structured import _group_columns
 
@@ -244,16 +244,9 @@ class CholmodCholesky(AbstractLinearSolver):
         self.gcols = tuple(jax.device_put(c.astype(np.int32)) for c in gcols)
         self.diag_index = jax.device_put(target(np.arange(n), np.arange(n)).astype(np.int32))
 
-    def _check(self, problem):
-        sizes = tuple((g.kind, g.size) for g in problem.groups)
-        if problem.num_variables != self.num_variables or sizes != self.group_sizes:
-            raise ValueError(f"CholmodCholesky: built for {self.num_variables} variables and groups "
-                             f"{self.group_sizes}, got {problem.num_variables} and {sizes}: "
-                             "build CholmodCholesky(problem) for this problem structure")
-
     def build(self, problem, lin: Linearization) -> SparseSystem:
         """``tril(H)``'s CSC data (then a trash slot), ``g`` and ``diag H``."""
-        self._check(problem)
+        check_structure(self, problem)
         buf, g = scatter_normal_equations(problem, lin, self.maps, self.gcols, self.diag_index, self.nnz + 1)
         return SparseSystem(buf, g, buf[self.diag_index])
 
@@ -272,13 +265,6 @@ class CholmodCholesky(AbstractLinearSolver):
         E = jnp.zeros((n, k), free.dtype).at[cols, jnp.arange(k)].set(1.0)
         X = _solve(self.box, system.buf, E * free[:, None])
         return X * free[:, None] * free[cols][None, :]
-
-    def covariance_blocks(self, problem, system: SparseSystem, blocks):
-        """Marginal blocks ``H^-1[b_i, b_i]`` for ``blocks`` ``(k, d)`` flat columns: ``(k, d, d)``."""
-        blocks = jnp.asarray(blocks)
-        k, d = blocks.shape
-        C = self.covariance_columns(problem, system, blocks.reshape(-1)).reshape(self.num_variables, k, d)
-        return C[blocks, jnp.arange(k)[:, None], :]
 
     def logdet(self, problem, system: SparseSystem):
         """``log det H`` (fixed variables contribute 0); not differentiable (see the module)."""

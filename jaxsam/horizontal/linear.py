@@ -92,11 +92,34 @@ class AbstractLinearSolver(eqx.Module):
     def logdet(self, problem, system):
         """``log det H`` over the free variables."""
 
+    def covariance_blocks(self, problem, system, blocks):
+        """Marginal blocks ``H^-1[b_i, b_i]`` for ``blocks`` ``(k, d)`` flat columns: ``(k, d, d)``.
+
+        One factorisation and ``k d`` right-hand sides (:meth:`covariance_columns`); returns
+        only the ``k`` blocks.
+        """
+        blocks = jnp.asarray(blocks)
+        k, d = blocks.shape
+        C = self.covariance_columns(problem, system, blocks.reshape(-1))   # (n, k d)
+        C = C.reshape(problem.num_variables, k, d)
+        return C[blocks, jnp.arange(k)[:, None], :]                        # (k, d, d)
+
     def gradient_and_diagonal(self, system):
         """``(g, diag H)`` of a built system, both ``(n,)`` in flat variable order: the LM
         loop's predicted decrease (gain ratio). Default: the system's ``g`` and ``diag``
         fields; override for a storage without them."""
         return system.g, system.diag
+
+
+def check_structure(solver, problem):
+    """Raise if ``problem``'s sizes are not those ``solver`` (a structured solver with
+    ``num_variables`` and ``group_sizes``) was built for."""
+    sizes = tuple((g.kind, g.size) for g in problem.groups)
+    if problem.num_variables != solver.num_variables or sizes != solver.group_sizes:
+        name = type(solver).__name__
+        raise ValueError(f"{name}: built for {solver.num_variables} variables and groups "
+                         f"{solver.group_sizes}, got {problem.num_variables} and {sizes}: "
+                         f"build {name}(problem) for this problem structure")
 
 
 class DenseSystem(NamedTuple):

@@ -60,7 +60,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
-from .linear import AbstractLinearSolver, Linearization, scatter_normal_equations
+from .linear import AbstractLinearSolver, Linearization, check_structure, scatter_normal_equations
 from .structured import _group_columns, _np_index
 
 __all__ = ["SparseCholesky", "SparseSystem", "sparse_structure", "SparseStructure"]
@@ -674,15 +674,8 @@ class SparseCholesky(AbstractLinearSolver):
 
     # -- checks and assembly -------------------------------------------------------------
 
-    def _check(self, problem):
-        sizes = tuple((g.kind, g.size) for g in problem.groups)
-        if problem.num_variables != self.num_variables or sizes != self.group_sizes:
-            raise ValueError(f"SparseCholesky: built for {self.num_variables} variables and groups "
-                             f"{self.group_sizes}, got {problem.num_variables} and {sizes}: "
-                             "build SparseCholesky(problem) for this problem structure")
-
     def build(self, problem, lin: Linearization) -> SparseSystem:
-        self._check(problem)
+        check_structure(self, problem)
         buf, g = scatter_normal_equations(problem, lin, self.maps, self.gcols, self.diag_index, self.buf_size)
         return SparseSystem(buf, g, buf[self.diag_index])
 
@@ -804,17 +797,6 @@ class SparseCholesky(AbstractLinearSolver):
         E = jnp.zeros((n, k), free.dtype).at[cols, jnp.arange(k)].set(1.0)
         X = self._solve_factored(self._factor(system.buf)[0], E * free[:, None])
         return X * free[:, None] * free[cols][None, :]
-
-    def covariance_blocks(self, problem, system: SparseSystem, blocks):
-        """Marginal blocks ``H^-1[b_i, b_i]`` for ``blocks`` ``(k, d)`` flat columns: ``(k, d, d)``.
-
-        One factorisation and ``k d`` right-hand sides; returns only the ``k`` blocks.
-        """
-        blocks = jnp.asarray(blocks)
-        k, d = blocks.shape
-        C = self.covariance_columns(problem, system, blocks.reshape(-1))   # (n, k d)
-        C = C.reshape(self.num_variables, k, d)
-        return C[blocks, jnp.arange(k)[:, None], :]                        # (k, d, d)
 
     def logdet(self, problem, system: SparseSystem):
         """``log det H`` (fixed variables contribute 0); reverse-differentiable."""

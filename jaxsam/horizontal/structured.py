@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .linear import AbstractLinearSolver, Linearization, scatter_normal_equations
+from .linear import AbstractLinearSolver, Linearization, check_structure, scatter_normal_equations
 from .variables import Pose2
 
 __all__ = ["ChainSchur", "ChainSystem", "chain_structure", "ChainStructure"]
@@ -330,15 +330,8 @@ class ChainSchur(AbstractLinearSolver):
         self.chain_cols = jnp.asarray(st.chain_cols.astype(np.int32))
         self.border_cols = jnp.asarray(st.border_cols.astype(np.int32))
 
-    def _check(self, problem):
-        sizes = tuple((g.kind, g.size) for g in problem.groups)
-        if problem.num_variables != self.num_variables or sizes != self.group_sizes:
-            raise ValueError(f"ChainSchur: built for {self.num_variables} variables and groups "
-                             f"{self.group_sizes}, got {problem.num_variables} and {sizes}: "
-                             "build ChainSchur(problem) for this problem structure")
-
     def build(self, problem, lin: Linearization) -> ChainSystem:
-        self._check(problem)
+        check_structure(self, problem)
         S, b = self.num_chain, self.num_border
         buf, g = scatter_normal_equations(problem, lin, self.maps, self.gcols, self.diag_index,
                                           18 * S + 3 * S * b + b * b + 1)

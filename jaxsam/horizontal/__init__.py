@@ -6,7 +6,8 @@
 - problems (:mod:`.problem`): ``make_problem`` computes the one column layout and reads the
   gauge from the graph;
 - linear solvers (``AbstractLinearSolver``): ``DenseCholesky``, ``ChainSchur``,
-  ``BlockJacobiPCG``, ``SparseCholesky``, and the automatic choice (``choose_linear_solver``);
+  ``BlockJacobiPCG``, ``SparseCholesky``, ``CholmodCholesky`` (an XLA custom call, CPU), and
+  the automatic choice (``choose_linear_solver``); shape bucketing (:mod:`.bucket`);
 - ``solve`` (one damped loop, implicit-differentiation adjoint), ``solve_batch``,
   ``marginal_covariances``.
 """
@@ -19,6 +20,7 @@ from .linear import AbstractLinearSolver, DenseCholesky
 from .structured import ChainSchur
 from .iterative import BlockJacobiPCG
 from .sparse import SparseCholesky
+from .cholmod import CholmodCholesky
 from .motion import body_increment, motion_covariance, motion_edge, predict
 from .observation import cartesian_observation, observation_covariance
 from .problem import Layout, Problem, cost, dof, make_problem, residuals, stack_problems

@@ -428,11 +428,12 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     """The step's NEES is ``e^T P^-1 e`` (now by a Cholesky factor, was ``eigh``): equal to a
     dense solve on the returned covariances; and the sensor-row NLL of the flat run equals
     the value of the two-factorisation implementation (0c02cda): the fourth pass made both
-    faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number."""
+    faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number. (With the
+    footprint of that time, 3 mm a step: the sixth pass made it ``FilterConfig.footprint``.)"""
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
     vehicle, prior = setup["vehicle"], setup["prior"]
-    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True)
+    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=0.003)
     out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
                                                  truth=t))(inputs, xt)
     e = np.asarray(out.mean - xt)
@@ -441,3 +442,38 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     np.testing.assert_allclose(np.asarray(out.nees), ref, rtol=1e-7)
     assert float(out.nll_sensors) == pytest.approx(NLL_SENSORS_FLAT_0C02CDA, rel=1e-9)
     assert float(out.nll) == pytest.approx(NLL_FLAT_0C02CDA, rel=1e-9)
+
+
+def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
+    """Issue 15, sixth pass: the element point's along-ground offset from the centre beam
+    per step is ``FilterConfig.footprint`` (0.3 mm), no longer ``NoiseParams.pseudo`` (3 mm),
+    which counted the range's spot a second time in the direction each laser measures. It is
+    the last entries of the process-noise std; on the seeded flat drive the filter's
+    time-mean NEES/n rises from OLD to NEW (below 1: the walks of the states the flat truth
+    does not have) and the pitch error is unchanged to 2%."""
+    assert V.FilterConfig().footprint == 0.0003
+    params = V.NoiseParams()
+    u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
+    moved = jnp.full(2, 0.025)
+    std_new = M.process_noise_std(params, u, moved, 0.0, 0.0, 0.0003)
+    std_old = M.process_noise_std(params, u, moved, 0.0, 0.0)
+    np.testing.assert_allclose(std_new[-2:], 0.0003)
+    np.testing.assert_allclose(std_old[-2:], params.pseudo)
+    np.testing.assert_array_equal(std_new[:-2], std_old[:-2])
+    truth, inputs = setup["runs"]["flat"]
+    xt = SV.truth_states(truth)
+    vehicle, prior = setup["vehicle"], setup["prior"]
+    res = {}
+    for fp in (0.003, 0.0003):
+        cfg = V.config_for(inputs, vehicle, prior, footprint=fp)
+        out = jax.jit(lambda i, t: V.vertical_filter(params, i, vehicle, prior, cfg, truth=t))(
+            inputs, xt)
+        res[fp] = (float(jnp.mean(out.nees)) / xt.shape[1],
+                   float(jnp.sqrt(jnp.mean((out.mean[:, 0] - truth.theta_r) ** 2))))
+    assert res[0.003][0] == pytest.approx(FOOTPRINT_OLD_ANEES, rel=1e-6)
+    assert res[0.0003][0] == pytest.approx(FOOTPRINT_NEW_ANEES, rel=1e-6)
+    assert res[0.0003][1] == pytest.approx(res[0.003][1], rel=0.02)  # 0.1319 vs 0.1301 deg
+
+
+FOOTPRINT_OLD_ANEES = 0.4804646223800676
+FOOTPRINT_NEW_ANEES = 0.5414892322134174

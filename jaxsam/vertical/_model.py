@@ -334,12 +334,14 @@ def predict_state(vehicle: Vehicle, x: Array, u: StepInput, w: Array,
 
 
 def process_noise_std(params: NoiseParams, u: StepInput, moved: Array, dz_var: Array,
-                      alpha_var: Array) -> Array:
+                      alpha_var: Array, footprint: float | Array | None = None) -> Array:
     """Standard deviations of the entries of ``w`` for one step.
 
     ``moved`` (``(n_lasers,)``, m) is how far each element point moved along the ground
     (slope and height random walks scale with it); ``dz_var`` and ``alpha_var`` are the
-    variances of the grid-derived inputs.
+    variances of the grid-derived inputs; ``footprint`` (m) the std of the hit's offset
+    along the ground from the centre beam per step (``None``: ``params.pseudo``, as before
+    issue 15's sixth pass; the filter passes ``FilterConfig.footprint``).
     """
     moved = jnp.abs(moved) + 0.005  # floor: the beam footprint is never a point on a line
     robot = jnp.stack([
@@ -352,8 +354,8 @@ def process_noise_std(params: NoiseParams, u: StepInput, moved: Array, dz_var: A
     ])
     ground = jnp.stack([params.slope * jnp.sqrt(moved), params.height * jnp.sqrt(moved)],
                        axis=-1).reshape(-1)
-    footprint = jnp.broadcast_to(params.pseudo, moved.shape)
-    return jnp.concatenate([robot, ground, footprint])
+    fp = params.pseudo if footprint is None else footprint
+    return jnp.concatenate([robot, ground, jnp.broadcast_to(fp, moved.shape)])
 
 
 # --------------------------------------------------------------------------- measurements

@@ -429,11 +429,11 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     dense solve on the returned covariances; and the sensor-row NLL of the flat run equals
     the value of the two-factorisation implementation (0c02cda): the fourth pass made both
     faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number. (With the
-    footprint of that time, 3 mm a step: the sixth pass made it ``FilterConfig.footprint``.)"""
+    footprint of that time, ``NoiseParams.pseudo`` a step: ``FilterConfig(footprint=None)``.)"""
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
     vehicle, prior = setup["vehicle"], setup["prior"]
-    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=0.003)
+    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None)
     out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
                                                  truth=t))(inputs, xt)
     e = np.asarray(out.mean - xt)
@@ -446,34 +446,40 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
 
 def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     """Issue 15, sixth pass: the element point's along-ground offset from the centre beam
-    per step is ``FilterConfig.footprint`` (0.3 mm), no longer ``NoiseParams.pseudo`` (3 mm),
-    which counted the range's spot a second time in the direction each laser measures. It is
-    the last entries of the process-noise std; on the seeded flat drive the filter's
-    time-mean NEES/n rises from OLD to NEW (below 1: the walks of the states the flat truth
-    does not have) and the pitch error is unchanged to 2%."""
-    assert V.FilterConfig().footprint == 0.0003
+    per step is ``FilterConfig.footprint`` (4e-5 rad) times the beam's range / sin(incidence),
+    no longer ``NoiseParams.pseudo`` (3 mm), which counted the range's spot a second time in
+    the direction each laser measures. ``process_noise_std`` takes it per laser; on the
+    seeded flat drive the filter's time-mean NEES/n rises from OLD to NEW (below 1: the
+    walks of the states the flat truth does not have) and the pitch error stays within 2%."""
+    assert V.FilterConfig().footprint == 4e-5
     params = V.NoiseParams()
     u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
     moved = jnp.full(2, 0.025)
-    std_new = M.process_noise_std(params, u, moved, 0.0, 0.0, 0.0003)
+    std_new = M.process_noise_std(params, u, moved, 0.0, 0.0, jnp.array([1e-4, 4e-4]))
     std_old = M.process_noise_std(params, u, moved, 0.0, 0.0)
-    np.testing.assert_allclose(std_new[-2:], 0.0003)
+    np.testing.assert_allclose(std_new[-2:], [1e-4, 4e-4])
     np.testing.assert_allclose(std_old[-2:], params.pseudo)
     np.testing.assert_array_equal(std_new[:-2], std_old[:-2])
+    # the spot lengths on level ground, vehicle level: laser 0 at 25 deg, laser 1 at 15 deg
+    vehicle = setup["vehicle"]
+    spot = [float(M.laser_vector(vehicle, 0.0, 0.0, d, 0.0, i)[0]
+                  / np.sin(M.incidence(vehicle, 0.0, 0.0, i)))
+            for i, d in enumerate(vehicle.nominal_hit_distance())]
+    np.testing.assert_allclose(spot, [0.6 / np.sin(25 * DEG) ** 2, 0.7 / np.sin(15 * DEG) ** 2])
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
-    vehicle, prior = setup["vehicle"], setup["prior"]
+    prior = setup["prior"]
     res = {}
-    for fp in (0.003, 0.0003):
+    for fp in (None, 4e-5):
         cfg = V.config_for(inputs, vehicle, prior, footprint=fp)
         out = jax.jit(lambda i, t: V.vertical_filter(params, i, vehicle, prior, cfg, truth=t))(
             inputs, xt)
         res[fp] = (float(jnp.mean(out.nees)) / xt.shape[1],
                    float(jnp.sqrt(jnp.mean((out.mean[:, 0] - truth.theta_r) ** 2))))
-    assert res[0.003][0] == pytest.approx(FOOTPRINT_OLD_ANEES, rel=1e-6)
-    assert res[0.0003][0] == pytest.approx(FOOTPRINT_NEW_ANEES, rel=1e-6)
-    assert res[0.0003][1] == pytest.approx(res[0.003][1], rel=0.02)  # 0.1319 vs 0.1301 deg
+    assert res[None][0] == pytest.approx(FOOTPRINT_OLD_ANEES, rel=1e-6)
+    assert res[4e-5][0] == pytest.approx(FOOTPRINT_NEW_ANEES, rel=1e-6)
+    assert res[4e-5][1] == pytest.approx(res[None][1], rel=0.02)
 
 
 FOOTPRINT_OLD_ANEES = 0.4804646223800676
-FOOTPRINT_NEW_ANEES = 0.5414892322134174
+FOOTPRINT_NEW_ANEES = 0.5294467560671597

@@ -218,20 +218,23 @@ class FilterConfig(eqx.Module):
             a pitching body).
         disabled: measurement groups to ignore (names from ``group_labels``, or
             ``"grid"`` for all grid rows), for ablations.
-        footprint: std (m) of the process noise that moves each element point along its
-            ground line, off the centre beam, every step (the beam's footprint). It was
-            ``NoiseParams.pseudo`` (3 mm a step) until issue 15's sixth pass; 0.3 mm now.
-            The range noise ``NoiseParams.range`` is the sensor's error against the
-            centre-beam distance, its spot included, so 3 mm of fresh along-ground offset a
-            step counted the spot a second time, in the direction each laser's pseudo row
-            measures: on the corridor the NEES along those two directions was 0.09 and 0.14
-            (``benchmarks/vertical_nees/eig_nees.py``), the ANEES/n 0.551 (200 runs); with
-            0.3 mm laser 1's direction is at 1.3 on level ground and the ANEES/n 0.748 (curb
-            0.559 -> 0.710; rough: lost and pitch RMSE unchanged). What is left there is
-            the filter's model error (eq. 17 to first order, the beam re-intersected with a
-            line): on the 5 deg climb (36-42 s) laser 1's direction reaches NEES 9 (0.85
-            with 1 mm) while laser 0's stays at 0.04-0.14; one value for both is a
-            compromise. Nonzero, so that ``d_i`` always has some process noise.
+        footprint: angular std (rad) of the beam's footprint: each step the element point
+            moves along its ground line, off the centre beam, with std ``footprint * range /
+            sin(incidence)`` (the spot's along-ground length per radian of beam). Until issue
+            15's sixth pass it was ``NoiseParams.pseudo`` (3 mm a step, whatever the range
+            and incidence). The range noise ``NoiseParams.range`` is the sensor's error
+            against the centre-beam distance, its spot included, so 3 mm of fresh
+            along-ground offset a step counted the spot a second time, in the direction each
+            laser's pseudo row measures: on the corridor the NEES along those two directions
+            was 0.09 and 0.14 (``benchmarks/vertical_nees/eig_nees.py``). A constant 0.3 mm
+            fits laser 1 on level ground (1.3) but not laser 0 (0.06) nor laser 1 on the
+            5 deg climb (9.3); scaled by range / sin(incidence) (10.4 m for laser 1 on level
+            ground, 3.4 m for laser 0, about 23 m for laser 1 on the climb), 4e-5 rad gives
+            1.37 / 0.15 on level ground and 1.88 / 0.28 on the climb. What the term stands
+            for in the simulation (its beams are rays) is the filter's own model error in
+            that direction, which scales the same way; the value is a calibration on the
+            corridor, not a beam divergence (a real one is 1e-2 rad, inside the range noise).
+            ``None``: the old constant ``NoiseParams.pseudo``.
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -254,7 +257,7 @@ class FilterConfig(eqx.Module):
     grid_correlation: float = eqx.field(default=0.3, static=True)
     schmidt_bias: bool = eqx.field(default=True, static=True)
     track_window: float = eqx.field(default=0.2, static=True)
-    footprint: float = eqx.field(default=0.0003, static=True)
+    footprint: float | None = eqx.field(default=4e-5, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -548,8 +551,16 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     x_pred, beam_ok = f(xw)
     J = jax.jacfwd(lambda v: f(v)[0])(xw)
     moved = jnp.stack([x_pred[M.i_d(i)] + dx - x[M.i_d(i)] for i in range(nl)])
-    Gs = J[:, n:] * M.process_noise_std(params, u, moved, dz_var, alpha_var,
-                                                cfg.footprint)[None, :]
+    # the footprint's along-ground length: range / sin(incidence) per radian of beam
+    th2, ts2 = x_pred[M.I_THETA_R], x_pred[M.I_THETA_S]
+    spot = []
+    for i in range(nl):
+        rng_i = M.laser_vector(vehicle, th2, ts2, x_pred[M.i_d(i)], x_pred[M.i_h(i)], i)[0]
+        sin_i = jnp.maximum(jnp.sin(M.incidence(vehicle, th2, x_pred[M.i_s(i)], i)),
+                            np.sin(cfg.min_incidence))
+        spot.append(jnp.abs(rng_i) / sin_i)
+    fp = None if cfg.footprint is None else cfg.footprint * jnp.stack(spot)
+    Gs = J[:, n:] * M.process_noise_std(params, u, moved, dz_var, alpha_var, fp)[None, :]
     P_pred = J[:, :n] @ P @ J[:, :n].T + Gs @ Gs.T
     new = state._replace(mean=x_pred, cov=0.5 * (P_pred + P_pred.T), x_front=xf2,
                          z_front=state.z_front + dz_meas,

@@ -339,9 +339,10 @@ def process_noise_std(params: NoiseParams, u: StepInput, moved: Array, dz_var: A
 
     ``moved`` (``(n_lasers,)``, m) is how far each element point moved along the ground
     (slope and height random walks scale with it); ``dz_var`` and ``alpha_var`` are the
-    variances of the grid-derived inputs; ``footprint`` (m) the std of the hit's offset
-    along the ground from the centre beam per step (``None``: ``params.pseudo``, as before
-    issue 15's sixth pass; the filter passes ``FilterConfig.footprint``).
+    variances of the grid-derived inputs; ``footprint`` (m, scalar or ``(n_lasers,)``) the
+    std of the hit's offset along the ground from the centre beam per step (``None``:
+    ``params.pseudo``, as before issue 15's sixth pass; the filter passes
+    ``FilterConfig.footprint`` times each beam's range / sin(incidence)).
     """
     moved = jnp.abs(moved) + 0.005  # floor: the beam footprint is never a point on a line
     robot = jnp.stack([

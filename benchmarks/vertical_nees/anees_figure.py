@@ -6,7 +6,8 @@
 Writes into this folder
 
 - ``corridor_anees_why.png``: (a) ANEES/n per step over the CLI's corridor drives (``RUNS``
-  runs x 60 s, the library defaults; the parent commit's 3 mm footprint for reference) with
+  runs x 60 s, the library defaults; the parent commit's 3 mm footprint, ``footprint=None``,
+  for reference) with
   its per-step 95% band, the steps where a beam or a wheel is on a kink shaded; (b) each
   state's ``e_i^2 / P_ii`` (2 s moving mean); (c) the scalar reason: a constant tracked by a
   random-walk model with gain ``K`` has NEES ``1 / (2 - K)`` in steady state (0.5 for a
@@ -37,7 +38,7 @@ MATCHED_PRIOR = dict(patch_sigma=PATCH, sigma_alpha=float(np.arctan(np.sqrt(2) *
 #: of FIX_SLOPE (1/sqrt(m)) instead of 0.1; with FIX_MATCHED=1 also the terms matched to the
 #: simulated corridor (level start patch, constant IMU bias, wheel-line rate FIX_ALPHA; the
 #: curb keeps the default 2 mm patch, its start has 2 mm texture)
-FIX_SLOPE = float(os.environ.get("FIX_SLOPE", "0.0125"))
+FIX_SLOPE = float(os.environ.get("FIX_SLOPE", "0.011"))
 FIX_ALPHA = float(os.environ.get("FIX_ALPHA", "0.03"))
 FIX_MATCHED = os.environ.get("FIX_MATCHED", "0") == "1"
 FIX = ((V.NoiseParams(alpha_rate=FIX_ALPHA, bias=1e-4 * DEG, slope=FIX_SLOPE), {}, MATCHED_PRIOR)
@@ -134,7 +135,7 @@ def main():
     kink = on_kink(truth)
     t = np.asarray(truth.t)[0]
     res.append(summary("default", r0, a0, kink, lo, hi))
-    r1, a1, _, _ = case("corridor", None, dict(footprint=0.003), None)
+    r1, a1, _, _ = case("corridor", None, dict(footprint=None), None)
     res.append(summary("parent: footprint 3 mm", r1, a1, kink, lo, hi))
     fig, axs = plt.subplots(3, 1, figsize=(10, 10), gridspec_kw=dict(height_ratios=[1, 1, 0.8]))
     panels(axs, t, [("library default", a0, dict(color="C0")),

@@ -160,3 +160,29 @@ def test_failed_build_leaves_no_library(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError):
         cholmod._build()
     assert not list((tmp_path / "ffi").glob("*.so"))
+
+
+def test_many_patterns_in_one_process_stay_correct():
+    """More patterns than the custom call keeps (16): each solve still equals dense Cholesky,
+    a pattern seen again after the reset included; one compiled function serves them all
+    (bucketed stored entries)."""
+    import equinox as eqx
+    from _graphs import pose_graph
+
+    from jaxsam.horizontal.cholmod import CholmodCholesky
+
+    N = 40
+    t = np.linspace(0, 4 * np.pi, N)
+    truth = np.stack([4 * np.cos(t), 4 * np.sin(t), t + np.pi / 2], 1)
+    go = eqx.filter_jit(lambda ls, p, v: ls.solve(p, _system(ls, p, v), 1e-3))
+    seeds = list(range(18)) + [0]
+    sizes = set()
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        ci = rng.choice(N - 12, 6, replace=False)
+        p, v = pose_graph(truth, np.concatenate([np.arange(N - 1), ci]),
+                          np.concatenate([np.arange(1, N), ci + 10]), rng)
+        ls = CholmodCholesky(p, bucket=True)
+        sizes.add(ls.nnz)
+        _close(go(ls, p, v), DENSE.solve(p, DENSE.build(p, linearize(p, v)), 1e-3))
+    assert len(sizes) == 1

@@ -8,8 +8,8 @@
 //   x = H^-1 rhs, logdet = log det H; both NaN when H is not positive definite.
 //
 // The AMD ordering and symbolic analysis are computed once per pattern (a hash of indptr and
-// indices) and kept for the process; each call is a numeric refactorisation (simplicial
-// LDL^T) and the solves. Built at first use by jaxsam.horizontal.cholmod (g++, system
+// indices) and kept for the process (at most 16 patterns, then all are dropped); each call is
+// a numeric refactorisation (simplicial LDL^T) and the solves. Built at first use by jaxsam.horizontal.cholmod (g++, system
 // SuiteSparse), loaded with ctypes and registered with jax.ffi.register_ffi_target.
 
 #include <cholmod.h>
@@ -38,6 +38,15 @@ struct State {
 std::mutex mu;
 std::unordered_map<uint64_t, State*> states;
 
+constexpr size_t kMaxPatterns = 16;  // symbolic analyses kept per process
+
+void free_state(State* s) {
+  if (s->L != nullptr) cholmod_free_factor(&s->L, &s->c);
+  if (s->A != nullptr) cholmod_free_sparse(&s->A, &s->c);
+  cholmod_finish(&s->c);
+  delete s;
+}
+
 uint64_t pattern_hash(const int32_t* p, int64_t np1, const int32_t* idx, int64_t nnz) {
   uint64_t h = 1469598103934665603ull;
   auto mix = [&h](uint64_t v) { h ^= v + 0x9e3779b97f4a7c15ull + (h << 6) + (h >> 2); };
@@ -59,6 +68,10 @@ State* state_for(const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
       return s;
     return nullptr;  // a hash collision between two patterns: refuse rather than mix them up
   }
+  if (states.size() >= kMaxPatterns) {  // many structures in one process: start over
+    for (auto& kv : states) free_state(kv.second);
+    states.clear();
+  }
   State* s = new State;
   cholmod_start(&s->c);
   s->c.print = 0;
@@ -69,14 +82,14 @@ State* state_for(const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
   s->c.method[0].ordering = CHOLMOD_AMD;
   s->c.postorder = 1;
   s->A = cholmod_allocate_sparse(n, n, nnz, 1, 1, -1, CHOLMOD_REAL, &s->c);
-  if (s->A == nullptr) return nullptr;
+  if (s->A == nullptr) { free_state(s); return nullptr; }
   int* Ap = static_cast<int*>(s->A->p);
   int* Ai = static_cast<int*>(s->A->i);
   for (int64_t k = 0; k <= n; ++k) Ap[k] = p[k];
   for (int64_t k = 0; k < nnz; ++k) Ai[k] = idx[k];
   std::memset(s->A->x, 0, nnz * sizeof(double));
   s->L = cholmod_analyze(s->A, &s->c);
-  if (s->L == nullptr) return nullptr;
+  if (s->L == nullptr) { free_state(s); return nullptr; }
   s->p.assign(p, p + n + 1);
   s->i.assign(idx, idx + nnz);
   states[h] = s;

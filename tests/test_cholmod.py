@@ -160,6 +160,9 @@ def test_failed_build_leaves_no_library(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError):
         cholmod._build()
     assert not list((tmp_path / "ffi").glob("*.so"))
+    monkeypatch.setenv("JAXSAM_SUITESPARSE_INCLUDE", str(tmp_path / "none"))   # headers missing:
+    with pytest.raises(FileNotFoundError, match="libsuitesparse-dev"):           # named, no compiler run
+        cholmod._build()
 
 
 def test_many_patterns_in_one_process_stay_correct():

@@ -25,7 +25,8 @@ A matrix that is not positive definite (an undamped step on a singular system) g
 dense Cholesky does, which the LM loop rejects.
 
 The shared library is compiled at first use with the system C++ compiler against the system
-SuiteSparse (Debian: ``apt install g++ libsuitesparse-dev``) into
+SuiteSparse (Debian: ``apt install g++ libsuitesparse-dev``; ``JAXSAM_SUITESPARSE_INCLUDE``
+names another folder holding ``cholmod.h``) into
 ``$JAXSAM_CACHE_DIR/ffi`` (else a temporary folder) and loaded with ``ctypes``;
 :func:`available` tells whether that worked (the reason: :func:`unavailable_reason`).
 """
@@ -71,11 +72,15 @@ def _build() -> Path:
     out = _library_folder() / f"jaxsam_cholmod_{tag}.so"
     if out.exists():
         return out
+    cxx = os.environ.get("CXX", "g++")
+    header = Path(os.environ.get("JAXSAM_SUITESPARSE_INCLUDE", "/usr/include/suitesparse")) / "cholmod.h"
+    if not header.exists():     # checked before running the compiler: a missing header costs nothing
+        raise FileNotFoundError(f"no {header} (install SuiteSparse's headers, e.g. apt install "
+                                "libsuitesparse-dev, or set JAXSAM_SUITESPARSE_INCLUDE)")
     out.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
     os.close(fd)
-    cxx = os.environ.get("CXX", "g++")
-    cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", f"-I{inc}", "-I/usr/include/suitesparse",
+    cmd = [cxx, "-O2", "-std=c++17", "-shared", "-fPIC", f"-I{inc}", f"-I{header.parent}",
            str(_SOURCE), "-o", tmp, "-lcholmod"]
     try:
         r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

@@ -136,8 +136,10 @@ def run(args) -> int:
         problem, values, bucket = g.problem, g.values, None
         if isinstance(solver.linear_solver, CholmodCholesky):
             # shapes rounded up to buckets: files of similar size share one compiled solve
+            from ..cache import cached_analysis
             problem, values = pad_problem(g.problem, g.values)
-            solver = make_solver(args.method, args.max_iters, CholmodCholesky(problem, bucket=True))
+            ls = cached_analysis(lambda: CholmodCholesky(problem, bucket=True), problem, tag=("cholmod", "bucket"))
+            solver = make_solver(args.method, args.max_iters, ls)
             bucket = {"variables": list(problem.layout.counts), "factors": [x.size for x in problem.groups],
                       "stored_entries": solver.linear_solver.nnz}
         sol, compile_s, solve_s = solve_chunked(problem, values, solver, args.chunk_iters,

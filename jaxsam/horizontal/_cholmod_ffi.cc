@@ -57,20 +57,26 @@ uint64_t pattern_hash(const int32_t* p, int64_t np1, const int32_t* idx, int64_t
   return h;
 }
 
+bool same_pattern(const State* s, const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
+  return static_cast<int64_t>(s->i.size()) == nnz && static_cast<int64_t>(s->p.size()) == n + 1 &&
+         std::memcmp(s->p.data(), p, (n + 1) * sizeof(int32_t)) == 0 &&
+         std::memcmp(s->i.data(), idx, nnz * sizeof(int32_t)) == 0;
+}
+
+State* last = nullptr;  // the pattern of the previous call: an LM loop repeats it, no hash needed
+
 State* state_for(const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
+  if (last != nullptr && same_pattern(last, p, n, idx, nnz)) return last;
   uint64_t h = pattern_hash(p, n + 1, idx, nnz);
   auto it = states.find(h);
   if (it != states.end()) {
-    State* s = it->second;
-    if (static_cast<int64_t>(s->i.size()) == nnz && static_cast<int64_t>(s->p.size()) == n + 1 &&
-        std::memcmp(s->p.data(), p, (n + 1) * sizeof(int32_t)) == 0 &&
-        std::memcmp(s->i.data(), idx, nnz * sizeof(int32_t)) == 0)
-      return s;
-    return nullptr;  // a hash collision between two patterns: refuse rather than mix them up
+    // a hash collision between two patterns: refuse rather than mix them up
+    return same_pattern(it->second, p, n, idx, nnz) ? (last = it->second) : nullptr;
   }
   if (states.size() >= kMaxPatterns) {  // many structures in one process: start over
     for (auto& kv : states) free_state(kv.second);
     states.clear();
+    last = nullptr;
   }
   State* s = new State;
   cholmod_start(&s->c);
@@ -93,7 +99,7 @@ State* state_for(const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
   s->p.assign(p, p + n + 1);
   s->i.assign(idx, idx + nnz);
   states[h] = s;
-  return s;
+  return last = s;
 }
 
 ffi::Error CholmodImpl(ffi::Buffer<ffi::F64> data, ffi::Buffer<ffi::F64> rhs,

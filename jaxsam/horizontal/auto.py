@@ -51,7 +51,7 @@ PCG_ITERATIONS = 600     # effective CG iterations per LM step: benchmarks/READM
                          # Intel 0.75 s / 6 steps, Victoria 45 s / 145 steps (~600), M3500 ~5000
 PCG_ENTRY = 3e-9         # s per Jacobian-block entry per CG iteration (two passes)
 PCG_STEP = 3e-5          # s per CG iteration overhead
-CHOLMOD_STEP = 1e-4      # s per CHOLMOD factor + solve call (callback, CSC wrapping)
+CHOLMOD_STEP = 1e-4      # s per CHOLMOD factor + solve call (custom call: copies, pattern check)
 CHOLMOD_ENTRY = 1.2e-7   # s per stored entry of tril(H): M3500 (58k entries) 6.8 ms simplicial, idle
 DENSE_MAX = 4000         # never dense above this many variables (memory, compile)
 

@@ -76,3 +76,15 @@ def test_experiment_writes_metrics_and_figures(tmp_path, scenario):
     assert m["lost_track_fraction"] == 0.0
     for f in ("fig16_pitch.png", "fig17_ground_profile.png", "anees.png"):
         assert (out / f).stat().st_size > 10_000
+
+
+def test_cli_noise_override_replaces_one_sigma_and_names_bad_input():
+    from jaxsam.experiments.vertical import _override_noise
+    base = V.NoiseParams()
+    p = _override_noise(base, ["slope=0.011", "gyro=0.02"])
+    assert p.slope == 0.011 and p.gyro == 0.02
+    assert p._replace(slope=base.slope, gyro=base.gyro) == base
+    for spec, msg in [("slop=0.1", "NAME one of"), ("slope", "NAME one of"),
+                      ("slope=abc", "not a number"), ("slope=-1", "> 0"), ("slope=nan", "> 0")]:
+        with pytest.raises(SystemExit, match=msg):
+            _override_noise(base, [spec])

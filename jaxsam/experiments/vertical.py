@@ -41,8 +41,30 @@ def add_arguments(parser):
                         help="rough: height std of the ground (m, default 0.03)")
     parser.add_argument("--terrain-length", type=float, default=0.3,
                         help="rough: correlation length of the ground (m, default 0.3)")
+    parser.add_argument("--noise", action="append", default=[], metavar="NAME=SIGMA",
+                        help="override one filter noise sigma of jaxsam.vertical.NoiseParams "
+                             "(SI units, after the scenario's defaults; repeatable), e.g. "
+                             "--noise slope=0.011")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     parser.add_argument("--out", default="jaxsam-vertical", help="output folder")
+
+
+def _override_noise(params, specs):
+    """``params`` with the ``NAME=SIGMA`` overrides of ``--noise`` (clear errors)."""
+    fields = params._fields
+    for spec in specs:
+        name, sep, value = spec.partition("=")
+        if not sep or name not in fields:
+            raise SystemExit(f"--noise {spec!r}: expected NAME=SIGMA with NAME one of "
+                             f"{', '.join(fields)}")
+        try:
+            sigma = float(value)
+        except ValueError:
+            raise SystemExit(f"--noise {spec!r}: {value!r} is not a number") from None
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise SystemExit(f"--noise {spec!r}: a sigma must be finite and > 0")
+        params = params._replace(**{name: sigma})
+    return params
 
 
 def run(args) -> int:
@@ -92,7 +114,7 @@ def run(args) -> int:
     prior = V.default_prior(vehicle, x_front=drive.x_start, **V.roughness_prior_sigmas(vehicle, ts, tl))
     cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
                        grid_resolution=0.05, **V.roughness_config(ts, tl))
-    params = V.roughness_noise(ts, tl)
+    params = _override_noise(V.roughness_noise(ts, tl), args.noise)
     x_true = jax.vmap(SV.truth_states)(truth)
     # the run's height datum is its start height (rough: different per run)
     priors = jax.vmap(lambda z: prior._replace(z_front=z))(z_start)
@@ -177,6 +199,7 @@ def run(args) -> int:
         "grazing_rejected_per_run": np.asarray(fl.grazing).sum(axis=1).mean(0).tolist(),
         "jump_reacquired_per_run": np.asarray(fl.jump).sum(axis=1).mean(0).tolist(),
         "inflated_per_run": dict(zip(labels, np.asarray(fl.inflated).sum(axis=1).mean(0).tolist())),
+        "noise_params": {k: float(v) for k, v in params._asdict().items()},
         "terrain_sigma": ts, "terrain_length": tl if rough else None,
         "filter_time_s": t_filter.s, "filter_compile_and_run_s": t_compile.s,
         "simulation_time_s": t_sim.s,

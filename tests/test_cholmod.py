@@ -113,6 +113,22 @@ def test_singular_system_gives_nan_not_an_exception(loop):
     assert np.all(np.isnan(np.asarray(jax.jit(lambda b: ls.solve_rhs(p, b, s.g))(bad))))
 
 
+def test_malformed_pattern_is_refused_with_its_name():
+    """The custom call checks a new pattern before CHOLMOD reads it (an out-of-range or
+    unsorted row would be out-of-bounds memory there); a valid one solves a 2 x 2 system."""
+    from jaxsam.horizontal.cholmod import _TARGET
+
+    out = (jax.ShapeDtypeStruct((2,), jnp.float64), jax.ShapeDtypeStruct((), jnp.float64))
+    call = jax.ffi.ffi_call(_TARGET, out)
+    data, rhs = jnp.array([4.0, 1.0, 3.0]), jnp.array([1.0, 2.0])
+    x, ld = call(data, rhs, jnp.array([0, 2, 3], jnp.int32), jnp.array([0, 1, 1], jnp.int32))
+    np.testing.assert_allclose(x, np.linalg.solve([[4.0, 1.0], [1.0, 3.0]], [1.0, 2.0]), rtol=1e-14)
+    np.testing.assert_allclose(ld, np.log(11.0), rtol=1e-14)
+    for indptr, indices in [([0, 2, 3], [0, 5, 1]), ([0, 2, 3], [1, 0, 1]), ([1, 2, 3], [0, 1, 1])]:
+        with pytest.raises(Exception, match="not a sorted CSC pattern"):
+            jax.block_until_ready(call(data, rhs, jnp.array(indptr, jnp.int32), jnp.array(indices, jnp.int32)))
+
+
 def test_auto_picks_cholmod_only_when_asked():
     from jaxsam.horizontal.auto import choose_linear_solver, linear_solver_by_name
     from jaxsam.horizontal.cholmod import CholmodCholesky

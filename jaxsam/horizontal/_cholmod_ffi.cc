@@ -63,6 +63,18 @@ bool same_pattern(const State* s, const int32_t* p, int64_t n, const int32_t* id
          std::memcmp(s->i.data(), idx, nnz * sizeof(int32_t)) == 0;
 }
 
+// A valid CSC pattern of an n x n lower triangle: indptr from 0 rising to nnz, each column's
+// rows strictly increasing inside [0, n). Checked once per new pattern, before CHOLMOD reads it.
+bool valid_pattern(const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
+  if (p[0] != 0 || p[n] != nnz) return false;
+  for (int64_t j = 0; j < n; ++j) {
+    if (p[j + 1] < p[j]) return false;
+    for (int64_t k = p[j]; k < p[j + 1]; ++k)
+      if (idx[k] < 0 || idx[k] >= n || (k > p[j] && idx[k] <= idx[k - 1])) return false;
+  }
+  return true;
+}
+
 State* last = nullptr;  // the pattern of the previous call: an LM loop repeats it, no hash needed
 
 State* state_for(const int32_t* p, int64_t n, const int32_t* idx, int64_t nnz) {
@@ -119,6 +131,10 @@ ffi::Error CholmodImpl(ffi::Buffer<ffi::F64> data, ffi::Buffer<ffi::F64> rhs,
   double* ld = logdet->typed_data();
   const double nan = std::numeric_limits<double>::quiet_NaN();
   std::lock_guard<std::mutex> lock(mu);
+  if ((last == nullptr || !same_pattern(last, indptr.typed_data(), n, indices.typed_data(), nnz)) &&
+      !valid_pattern(indptr.typed_data(), n, indices.typed_data(), nnz))
+    return ffi::Error(ffi::ErrorCode::kInvalidArgument,
+                      "jaxsam_cholmod: indptr / indices are not a sorted CSC pattern of an n x n matrix");
   State* s = state_for(indptr.typed_data(), n, indices.typed_data(), nnz);
   if (s == nullptr)
     return ffi::Error(ffi::ErrorCode::kInternal, "jaxsam_cholmod: CHOLMOD analysis failed");
@@ -147,6 +163,7 @@ ffi::Error CholmodImpl(ffi::Buffer<ffi::F64> data, ffi::Buffer<ffi::F64> rhs,
     return ffi::Error::Success();
   }
   cholmod_dense* B = cholmod_allocate_dense(n, m, n, CHOLMOD_REAL, &s->c);
+  if (B == nullptr) return ffi::Error(ffi::ErrorCode::kInternal, "jaxsam_cholmod: out of memory");
   double* Bx = static_cast<double*>(B->x);
   const double* r = rhs.typed_data();
   for (int64_t a = 0; a < n; ++a)

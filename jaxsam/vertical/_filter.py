@@ -235,6 +235,13 @@ class FilterConfig(eqx.Module):
             that direction, which scales the same way; the value is a calibration on the
             corridor, not a beam divergence (a real one is 1e-2 rad, inside the range noise).
             ``None``: the old constant ``NoiseParams.pseudo``.
+        gap_cells: how many cells behind and ahead of a wheel the front-wheel height search
+            for written cells around an unwritten one, to bridge the gap by the line between
+            them (:func:`._grid.bridge`). 40 (2 m) covers the start gap between the start
+            patch and the first laser hit (17-35 cells on rough ground) and the lee of the
+            crests (1-2 cells). Before issue 15's seventh pass (0) the front wheel was
+            dead-reckoned level over a gap and never re-aligned with the cell it entered:
+            on rough ground the profile drifted by metres (ground RMSE 0.94 m, 200 runs).
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -258,6 +265,7 @@ class FilterConfig(eqx.Module):
     schmidt_bias: bool = eqx.field(default=True, static=True)
     track_window: float = eqx.field(default=0.2, static=True)
     footprint: float | None = eqx.field(default=4e-5, static=True)
+    gap_cells: int = eqx.field(default=40, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -364,7 +372,7 @@ class FilterState(NamedTuple):
         mean: ``(n,)`` state mean; cov: ``(n, n)`` its covariance.
         x_front: front-wheel along-track position (m, odometry).
         z_front: its dead-reckoned absolute height (m).
-        acc: ``(3,)`` the ``z_front`` dead-reckoning accumulators (see :class:`Grid`).
+        acc: ``(4,)`` the ``z_front`` dead-reckoning accumulators (see :class:`Grid`).
         grid: ``(n_cells, F)`` the packed ground grid (:mod:`._grid`).
         last: ``(1 + n_lasers,)`` grid cell last read by the rear wheel and each grid row.
         misses: ``(n_lasers,)`` steps in a row each laser was beyond its gate.
@@ -375,7 +383,7 @@ class FilterState(NamedTuple):
     cov: Float[Array, "n n"]
     x_front: Float[Array, ""]
     z_front: Float[Array, ""]
-    acc: Float[Array, "3"]
+    acc: Float[Array, "4"]
     grid: Float[Array, "C F"]
     last: Int[Array, "m"]
     misses: Int[Array, "nl"]
@@ -507,16 +515,23 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
                                                         ("beta_s", 0.0)))
         return s - bs * v["b_ref"], vs, bs, s, v["b_ref"]   # bias-considered slope
 
+    def pair_var(va, vb, wa, wb, ka, kb):
+        # the variance of the difference of two cells' height errors (see below)
+        track = (wa == wb) & (wa < nl) & (wa >= 0) \
+            & (jnp.abs(kb - ka) * dt <= cfg.track_window + 1e-9)
+        return jnp.where(track, jnp.abs(va - vb), va + vb)
+
     sc_f, vs_f, bs_f, s_f, bref_f = slope_under(xf + 0.5 * dx)
     sc_r, vs_r, bs_r, _, _ = slope_under(xf - b * cos_a + 0.5 * dx)
     # front-wheel height change: the secant of the grid heights under the front wheel; each
-    # cell's error is beta_h (b_ref - bias) + residual, a known bias dependence
-    f1, f2 = _grid.read(cfg, grid, xf), _grid.read(cfg, grid, xf2)
-    both = f1["written"] & f2["written"]
-    crossed = (f1["cell"] != f2["cell"]).astype(float)
+    # cell's error is beta_h (b_ref - bias) + residual, a known bias dependence. A cell the
+    # lasers never wrote is bridged by the line between the written cells around it
+    # (_grid.bridge, within cfg.gap_cells), so the secant telescopes across the gap.
+    f1, f2 = (_grid.bridge(cfg, grid, xq, cfg.gap_cells) for xq in (xf, xf2))
+    both = f1["known"] & f2["known"]
+    crossed = (f1["written"] & f2["written"] & (f1["cell"] != f2["cell"])).astype(float)
     dz_meas = jnp.where(both, f2["z"] - f1["z"], dx * s_f)
-    a_inc = jnp.where(both, f2["beta_h"] * f2["b_ref"] - f1["beta_h"] * f1["b_ref"],
-                      dx * bs_f * bref_f)
+    a_inc = jnp.where(both, f2["a"] - f1["a"], dx * bs_f * bref_f)
     b_inc = jnp.where(both, f2["beta_h"] - f1["beta_h"], dx * bs_f)
     # Crossing into the next cell, the secant is the difference of two cells written at
     # different times (often by different lasers): their errors differ by both cells' own
@@ -533,12 +548,29 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     # var_1 + var_2. (Independent errors there, as before, put twice a cell's variance on
     # every h_i at every crossing on smooth ground, and the gyro sigma fitted by the NLL
     # absorbed it: 0.57 of the truth; 0.82 with a 2-step window, 0.93 with 4 steps.)
-    track = (f1["writer"] == f2["writer"]) & (f1["writer"] < nl) & (f1["writer"] >= 0) \
-        & (jnp.abs(f2["step"] - f1["step"]) * dt <= cfg.track_window + 1e-9)
-    pair_var = jnp.where(track, jnp.abs(f1["var_h"] - f2["var_h"]), f1["var_h"] + f2["var_h"])
-    cell_var = pair_var + jnp.abs(f2["acc0"] - f1["acc0"])
-    dz_var = dx * dx * vs_f + jnp.where(both, crossed * (params.height ** 2 * cfg.grid_resolution
-                                                         + cell_var), 0.0)
+    # The drift between the two writes is the difference of acc[3], the variance of the
+    # crossings' own terms (cells, height walk), not of acc[0]: acc[0] holds every
+    # crossing's drift term as well, and taking the drift from it counted the drift of
+    # earlier crossings again at each one (exponential growth on rough ground, 3e8 m^2 in
+    # 60 s; with the gaps bridged, NaN in 200 runs). acc[0] itself is unchanged: the
+    # conservative variance the grid and rear-wheel rows use.
+    walk = params.height ** 2 * cfg.grid_resolution
+    own = crossed * (walk + pair_var(f1["var_h"], f2["var_h"], f1["writer"], f2["writer"],
+                                     f1["step"], f2["step"]))
+    drift = crossed * jnp.abs(f2["acc3"] - f1["acc3"])
+    # A step inside a bridged gap carries, in proportion to its length, the variance of one
+    # crossing between the gap's end cells, plus the ground's departure from the line (the
+    # height walk over the step); no crossing term at the gap's edges (the line is
+    # continuous with both end cells).
+    g = {k: jnp.where(f2["gap"], f2[k], f1[k]) for k in ("end_var_h", "end_acc3", "end_writer",
+                                                         "end_step", "gap_len")}
+    in_gap = both & (f1["gap"] | f2["gap"])
+    frac = jnp.where(in_gap, jnp.abs(dx) / g["gap_len"], 0.0)
+    own = own + frac * pair_var(*g["end_var_h"], *g["end_writer"], *g["end_step"]) \
+        + jnp.where(in_gap, params.height ** 2 * jnp.abs(dx), 0.0)
+    drift = drift + frac * jnp.abs(g["end_acc3"][1] - g["end_acc3"][0])
+    own_var = dx * dx * vs_f + jnp.where(both, own, 0.0)
+    dz_var = own_var + jnp.where(both, drift, 0.0)
     scale = dx / (b * cos_a * dt)
     u = StepInput(dt=dt, dx=dx, dz_front=dz_meas - a_inc, alpha_rate=scale * (sc_r - sc_f),
                   dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f))
@@ -564,7 +596,7 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     P_pred = J[:, :n] @ P @ J[:, :n].T + Gs @ Gs.T
     new = state._replace(mean=x_pred, cov=0.5 * (P_pred + P_pred.T), x_front=xf2,
                          z_front=state.z_front + dz_meas,
-                         acc=state.acc + jnp.stack([dz_var, a_inc, b_inc]))
+                         acc=state.acc + jnp.stack([dz_var, a_inc, b_inc, own_var]))
     return new, beam_ok
 
 
@@ -755,6 +787,7 @@ def _store(state: FilterState, write: Array, k, vehicle: Vehicle, cfg: FilterCon
                            var_h=jnp.maximum(P[M.i_h(i), M.i_h(i)] - bh * bh * pbb, 1e-12),
                            var_s=jnp.maximum(P[M.i_s(i), M.i_s(i)] - bs * bs * pbb, 1e-12),
                            acc0=state.acc[0], acc1=state.acc[1], acc2=state.acc[2],
+                           acc3=state.acc[3],
                            beta_h=bh, beta_s=bs, b_ref=x[M.I_BIAS], writer=float(i),
                            step=k.astype(float))
     return state._replace(grid=grid)
@@ -827,7 +860,7 @@ def init_state(prior: Prior, vehicle: Vehicle, cfg: FilterConfig) -> FilterState
     """The carry at step -1: the prior and the grid with its start patch."""
     nl = vehicle.n_lasers
     return FilterState(mean=prior.mean, cov=prior.cov, x_front=prior.x_front,
-                       z_front=prior.z_front, acc=jnp.zeros(3),
+                       z_front=prior.z_front, acc=jnp.zeros(4),
                        grid=_grid.pack(initial_grid(cfg, vehicle, prior)),
                        last=jnp.full(1 + nl, -1, dtype=jnp.int32),
                        misses=jnp.zeros(nl, dtype=jnp.int32), imu_run=jnp.zeros((), jnp.int32))

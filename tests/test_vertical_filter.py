@@ -339,8 +339,11 @@ def test_rough_terrain_regression():
     # the shallow laser's jump test: with the matched height walk it fires here (4 times);
     # with the calibrated walk (x5) the element's hit-distance sigma is larger and the same
     # hit shifts stay inside its 3 sigma + 3 cm (0 jumps), a jumped range is never used
+    # (and with the gaps bridged, seventh pass, it does not fire with the matched walk either:
+    # the jump path is checked with the gaps dead-reckoned level, as before)
+    cfg1 = V.config_for(inputs, vehicle, prior, gap_cells=0, **V.roughness_config(0.03, 0.3))
     out1 = jax.jit(lambda i: V.vertical_filter(V.roughness_noise(0.03, 0.3, height_gain=1.0), i,
-                                               vehicle, prior, cfg))(inputs)
+                                               vehicle, prior, cfg1))(inputs)
     fl1 = jax.tree.map(np.asarray, out1.flags)
     assert fl1.jump[:, 1].sum() >= 3
     assert not fl1.used[fl1.jump[:, 1] | fl1.grazing[:, 1], 1].any()
@@ -391,6 +394,44 @@ def test_rough_terrain_regression_six_drives():
     assert np.rad2deg(np.max(np.abs(err))) < 2.3                 # 2.12 (1.63 before, was 2.90)
 
 
+def test_rough_ground_profile_bridges_the_never_written_cells():
+    """Four seeded 24 s rough drives (sigma 3 cm, length 0.3 m): the final ground profile
+    against the truth on the written cells. Before issue 15's seventh pass the front wheel
+    was dead-reckoned level over the cells the lasers never wrote (the start gap up to the
+    first laser hit, the lee of the crests) and never re-aligned with the cell it entered:
+    profile RMS 0.162 m (0.290, 0.056, 0.040, 0.127 per drive), front-wheel height error at
+    the end up to 0.54 m. Bridged by the line between the written cells around each gap
+    (``FilterConfig.gap_cells``): 0.078 m (0.019, 0.038, 0.020, 0.151; the last is the IMU
+    bias error, unobservable on a rough start, tilting the whole profile), at most 0.25 m.
+    The flat-ground baseline (the start height) is 0.040 m here."""
+    vehicle = V.Vehicle()
+    drive = SV.DriveConfig(duration=24.0)
+    sig, ell = 0.03, 0.3
+
+    def one(k):
+        kt, kd = jax.random.split(k)
+        ter = T.rough(kt, extent=(-2.0, 16.0, -1.0, 1.0), sigma=sig, correlation_length=ell)
+        truth, inputs = SV.simulate_drive(kd, ter, vehicle, drive)
+        return ter, truth, inputs, SV.ground_height_along(ter, 0.0, 0.0)
+
+    ter, truth, inputs, z0 = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(7), 4))
+    prior = V.default_prior(vehicle, **V.roughness_prior_sigmas(vehicle, sig, ell))
+    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
+                       **V.roughness_config(sig, ell))
+    out = jax.jit(jax.vmap(lambda i, z: V.vertical_filter(
+        V.roughness_noise(sig, ell), i, vehicle, prior._replace(z_front=z), cfg)))(inputs, z0)
+    gx = np.asarray(out.grid.x)
+    zt = np.asarray(jax.vmap(lambda t, x: SV.ground_height_along(t, x, 0.0))(ter, jnp.asarray(gx)))
+    cells = (np.asarray((out.grid.writer >= 0) & (out.grid.step >= 0)) & (gx >= 0.0)
+             & (gx <= np.asarray(out.x_front[:, -1:])))
+    err = np.where(cells, np.asarray(out.grid.z) - zt, 0.0)
+    per_drive = np.sqrt(np.sum(err ** 2, axis=1) / np.sum(cells, axis=1))
+    assert np.sqrt(np.sum(err ** 2) / np.sum(cells)) < 0.10          # 0.078 (was 0.162)
+    assert np.median(per_drive) < 0.04                                 # 0.029 (was 0.091)
+    assert np.max(np.abs(np.asarray(out.z_front[:, -1] - truth.z_front[:, -1]))) < 0.35  # 0.25
+    assert np.all(np.isfinite(np.asarray(out.mean)))
+
+
 #: the flat run's NLLs from the two-factorisation implementation at 0c02cda
 NLL_SENSORS_FLAT_0C02CDA = -6611.819729530647
 NLL_FLAT_0C02CDA = -7043.407889158692
@@ -429,11 +470,13 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     dense solve on the returned covariances; and the sensor-row NLL of the flat run equals
     the value of the two-factorisation implementation (0c02cda): the fourth pass made both
     faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number. (With the
-    footprint of that time, ``NoiseParams.pseudo`` a step: ``FilterConfig(footprint=None)``.)"""
+    footprint of that time, ``NoiseParams.pseudo`` a step: ``FilterConfig(footprint=None)``,
+    and the crossings of that time: ``gap_cells=0, own_drift=False``.)"""
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
     vehicle, prior = setup["vehicle"], setup["prior"]
-    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None)
+    cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None,
+                       gap_cells=0, own_drift=False)
     out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
                                                  truth=t))(inputs, xt)
     e = np.asarray(out.mean - xt)
@@ -450,7 +493,8 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     no longer ``NoiseParams.pseudo`` (3 mm), which counted the range's spot a second time in
     the direction each laser measures. ``process_noise_std`` takes it per laser; on the
     seeded flat drive the filter's time-mean NEES/n rises from OLD to NEW (below 1: the
-    walks of the states the flat truth does not have) and the pitch error stays within 2%."""
+    walks of the states the flat truth does not have) and the pitch error stays within 2%.
+    (The crossings of that time: ``gap_cells=0, own_drift=False``, issue 15's seventh pass.)"""
     assert V.FilterConfig().footprint == 4e-5
     params = V.NoiseParams()
     u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
@@ -471,7 +515,7 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     prior = setup["prior"]
     res = {}
     for fp in (None, 4e-5):
-        cfg = V.config_for(inputs, vehicle, prior, footprint=fp)
+        cfg = V.config_for(inputs, vehicle, prior, footprint=fp, gap_cells=0, own_drift=False)
         out = jax.jit(lambda i, t: V.vertical_filter(params, i, vehicle, prior, cfg, truth=t))(
             inputs, xt)
         res[fp] = (float(jnp.mean(out.nees)) / xt.shape[1],

@@ -242,6 +242,11 @@ class FilterConfig(eqx.Module):
             crests (1-2 cells). Before issue 15's seventh pass (0) the front wheel was
             dead-reckoned level over a gap and never re-aligned with the cell it entered:
             on rough ground the profile drifted by metres (ground RMSE 0.94 m, 200 runs).
+        own_drift: take the dead-reckoning drift between two cells' writes (a crossing's
+            process noise) from the accumulator of the steps' own terms, ``acc[3]``; False:
+            from ``acc[0]``, as before issue 15's seventh pass, which holds the earlier
+            crossings' drift terms again (exponential growth on rough ground, 3e8 m^2 in
+            60 s; with the gaps bridged, NaN in some of 200 rough runs).
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -266,6 +271,7 @@ class FilterConfig(eqx.Module):
     track_window: float = eqx.field(default=0.2, static=True)
     footprint: float | None = eqx.field(default=4e-5, static=True)
     gap_cells: int = eqx.field(default=40, static=True)
+    own_drift: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -553,22 +559,23 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     # crossing's drift term as well, and taking the drift from it counted the drift of
     # earlier crossings again at each one (exponential growth on rough ground, 3e8 m^2 in
     # 60 s; with the gaps bridged, NaN in 200 runs). acc[0] itself is unchanged: the
-    # conservative variance the grid and rear-wheel rows use.
+    # conservative variance the grid and rear-wheel rows use (cfg.own_drift False: the old).
     walk = params.height ** 2 * cfg.grid_resolution
     own = crossed * (walk + pair_var(f1["var_h"], f2["var_h"], f1["writer"], f2["writer"],
                                      f1["step"], f2["step"]))
-    drift = crossed * jnp.abs(f2["acc3"] - f1["acc3"])
+    dk = "acc3" if cfg.own_drift else "acc0"
+    drift = crossed * jnp.abs(f2[dk] - f1[dk])
     # A step inside a bridged gap carries, in proportion to its length, the variance of one
     # crossing between the gap's end cells, plus the ground's departure from the line (the
     # height walk over the step); no crossing term at the gap's edges (the line is
     # continuous with both end cells).
-    g = {k: jnp.where(f2["gap"], f2[k], f1[k]) for k in ("end_var_h", "end_acc3", "end_writer",
+    g = {k: jnp.where(f2["gap"], f2[k], f1[k]) for k in ("end_var_h", "end_" + dk, "end_writer",
                                                          "end_step", "gap_len")}
     in_gap = both & (f1["gap"] | f2["gap"])
     frac = jnp.where(in_gap, jnp.abs(dx) / g["gap_len"], 0.0)
     own = own + frac * pair_var(*g["end_var_h"], *g["end_writer"], *g["end_step"]) \
         + jnp.where(in_gap, params.height ** 2 * jnp.abs(dx), 0.0)
-    drift = drift + frac * jnp.abs(g["end_acc3"][1] - g["end_acc3"][0])
+    drift = drift + frac * jnp.abs(g["end_" + dk][1] - g["end_" + dk][0])
     own_var = dx * dx * vs_f + jnp.where(both, own, 0.0)
     dz_var = own_var + jnp.where(both, drift, 0.0)
     scale = dx / (b * cos_a * dt)

@@ -147,7 +147,7 @@ def bridge(cfg, packed: Array, x, window: int) -> dict:
     Returns the :func:`read` dict with, in a gap, ``z`` and ``beta_h`` of the line, plus
     ``a`` (``beta_h * b_ref``, on the line in a gap), ``gap`` (bridged), ``known``
     (written or bridged), ``gap_len`` (m) and the end cells' ``end_var_h``,
-    ``end_acc3``, ``end_writer``, ``end_step`` (``(2,)``: behind, ahead).
+    ``end_acc0``, ``end_acc3``, ``end_writer``, ``end_step`` (``(2,)``: behind, ahead).
     """
     v = read(cfg, packed, x)
     offs = jnp.arange(-window, window + 1)
@@ -173,5 +173,6 @@ def bridge(cfg, packed: Array, x, window: int) -> dict:
              a=sel(ap + t * (an - ap), v["beta_h"] * v["b_ref"]),
              beta_h=sel(bp + t * (bn - bp), v["beta_h"]),
              gap=gap, known=v["written"] | gap, gap_len=L, end_var_h=end("var_h"),
-             end_acc3=end("acc3"), end_writer=end("writer"), end_step=end("step"))
+             end_acc0=end("acc0"), end_acc3=end("acc3"), end_writer=end("writer"),
+             end_step=end("step"))
     return v

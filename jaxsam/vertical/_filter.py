@@ -534,7 +534,8 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     # lasers never wrote is bridged by the line between the written cells around it
     # (_grid.bridge, within cfg.gap_cells), so the secant telescopes across the gap.
     f1, f2 = (_grid.bridge(cfg, grid, xq, cfg.gap_cells) for xq in (xf, xf2))
-    both = f1["known"] & f2["known"]
+    # leaving the start gap the front wheel is not re-aligned with the first cell
+    both = f1["known"] & f2["known"] & ~(f1["patch_gap"] & ~f2["gap"])
     crossed = (f1["written"] & f2["written"] & (f1["cell"] != f2["cell"])).astype(float)
     dz_meas = jnp.where(both, f2["z"] - f1["z"], dx * s_f)
     a_inc = jnp.where(both, f2["a"] - f1["a"], dx * bs_f * bref_f)

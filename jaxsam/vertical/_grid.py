@@ -167,12 +167,19 @@ def bridge(cfg, packed: Array, x, window: int) -> dict:
     gap = ~v["written"] & jnp.any(back) & jnp.any(ahead)
     ap, an = f["beta_h"][ip] * f["b_ref"][ip], f["beta_h"][jn] * f["b_ref"][jn]
     bp, bn = f["beta_h"][ip], f["beta_h"][jn]
+    # behind the gap the start patch: its slope prior continued over the gap and the line to
+    # the first hit, weighted by their variances at the gap's end (a known level start
+    # keeps the level, as before; a rough start takes the line)
+    patch = f["step"][ip] < 0
+    vp = f["var_s"][ip] * L ** 2
+    wt = jnp.where(patch, vp / (vp + f["var_h"][ip] + f["var_h"][jn]), 1.0)
+    zn, an, bn = zp + wt * (zn - zp), ap + wt * (an - ap), bp + wt * (bn - bp)
     sel = lambda g, o: jnp.where(gap, g, o)  # noqa: E731
     end = lambda k: jnp.stack([f[k][ip], f[k][jn]])  # noqa: E731
     v.update(z=sel(zp + t * (zn - zp), v["z"]),
              a=sel(ap + t * (an - ap), v["beta_h"] * v["b_ref"]),
              beta_h=sel(bp + t * (bn - bp), v["beta_h"]),
-             gap=gap, known=v["written"] | gap, gap_len=L, end_var_h=end("var_h"),
+             gap=gap, known=v["written"] | gap, patch_gap=gap & patch, gap_len=L, end_var_h=end("var_h"),
              end_acc0=end("acc0"), end_acc3=end("acc3"), end_writer=end("writer"),
              end_step=end("step"))
     return v

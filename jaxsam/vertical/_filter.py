@@ -242,6 +242,10 @@ class FilterConfig(eqx.Module):
             crests (1-2 cells). Before issue 15's seventh pass (0) the front wheel was
             dead-reckoned level over a gap and never re-aligned with the cell it entered:
             on rough ground the profile drifted by metres (ground RMSE 0.94 m, 200 runs).
+            The start gap is bridged from the patch's slope prior and the first cell by
+            their variances and, as before, not re-aligned on leaving it: re-aligned, a
+            level start's first laser cell error costs pitch (corridor 0.174 -> 0.180 deg,
+            curb one run of 200 lost).
         own_drift: take the dead-reckoning drift between two cells' writes (a crossing's
             process noise) from the accumulator of the steps' own terms, ``acc[3]``; False:
             from ``acc[0]``, as before issue 15's seventh pass, which holds the earlier

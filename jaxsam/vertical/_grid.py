@@ -142,11 +142,15 @@ def bridge(cfg, packed: Array, x, window: int) -> dict:
     straight line from the nearest written cell behind (at its upper edge, extrapolated
     with its slope) to the nearest one ahead (at its lower edge): continuous with both, so
     heights read along the path telescope across the gap. (The lasers look metres ahead,
-    so the cell ahead of a wheel is written by the time the wheel gets there.)
+    so the cell ahead of a wheel is written by the time the wheel gets there.) Behind the
+    start gap lies the start patch: there the line's end height is the inverse-variance
+    mean of the patch continued with its slope (variance ``var_s L^2``) and the first cell
+    (``var_h`` of both ends), so a known level start (slope std 0.1 deg) stays level and a
+    rough one (``sigma / ell``) takes the line; ``patch_gap`` marks it.
 
     Returns the :func:`read` dict with, in a gap, ``z`` and ``beta_h`` of the line, plus
     ``a`` (``beta_h * b_ref``, on the line in a gap), ``gap`` (bridged), ``known``
-    (written or bridged), ``gap_len`` (m) and the end cells' ``end_var_h``,
+    (written or bridged), ``patch_gap``, ``gap_len`` (m) and the end cells' ``end_var_h``,
     ``end_acc0``, ``end_acc3``, ``end_writer``, ``end_step`` (``(2,)``: behind, ahead).
     """
     v = read(cfg, packed, x)
@@ -179,7 +183,8 @@ def bridge(cfg, packed: Array, x, window: int) -> dict:
     v.update(z=sel(zp + t * (zn - zp), v["z"]),
              a=sel(ap + t * (an - ap), v["beta_h"] * v["b_ref"]),
              beta_h=sel(bp + t * (bn - bp), v["beta_h"]),
-             gap=gap, known=v["written"] | gap, patch_gap=gap & patch, gap_len=L, end_var_h=end("var_h"),
+             gap=gap, known=v["written"] | gap, patch_gap=gap & patch, gap_len=L,
+             end_var_h=end("var_h"),
              end_acc0=end("acc0"), end_acc3=end("acc3"), end_writer=end("writer"),
              end_step=end("step"))
     return v

@@ -349,7 +349,31 @@ def test_rough_terrain_regression():
     assert not fl1.used[fl1.jump[:, 1] | fl1.grazing[:, 1], 1].any()
 
 
-def test_rough_terrain_regression_six_drives():
+@pytest.fixture(scope="module")
+def rough_six():
+    """Six seeded 20 s drives, each on its own rough terrain (sigma 3 cm, length 0.3 m),
+    filtered once with the library defaults (shared by the two tests below)."""
+    vehicle = V.Vehicle()
+    drive = SV.DriveConfig(duration=20.0)
+    sig, ell = 0.03, 0.3
+
+    def one(k):
+        kt, kd = jax.random.split(k)
+        ter = T.rough(kt, extent=(-2.0, 14.0, -1.0, 1.0), sigma=sig, correlation_length=ell)
+        truth, inputs = SV.simulate_drive(kd, ter, vehicle, drive)
+        return ter, truth, inputs, SV.ground_height_along(ter, 0.0, 0.0)
+
+    ter, truth, inputs, z0 = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(15), 6))
+    prior = V.default_prior(vehicle, **V.roughness_prior_sigmas(vehicle, sig, ell))
+    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
+                       **V.roughness_config(sig, ell))
+    params = V.roughness_noise(sig, ell)
+    out = jax.jit(jax.vmap(lambda i, z: V.vertical_filter(
+        params, i, vehicle, prior._replace(z_front=z), cfg)))(inputs, z0)
+    return drive, ter, truth, out
+
+
+def test_rough_terrain_regression_six_drives(rough_six):
     """Six seeded 20 s drives, each on its own rough terrain (sigma 3 cm, length 0.3 m).
 
     Before the second issue-15 pass (5f59ec2) five of the six lost track (pitch error
@@ -366,69 +390,34 @@ def test_rough_terrain_regression_six_drives():
     Fourth pass: with the height walk calibrated (``roughness_noise(height_gain=5)``) none is
     lost (drive 4: RMS 1.45 -> 0.69 deg, largest |error| / sigma 5.6 -> 2.3); all six: RMS
     0.598 deg, max 1.27 deg."""
-    vehicle = V.Vehicle()
-    drive = SV.DriveConfig(duration=20.0)
-    sig, ell = 0.03, 0.3
-
-    def one(k):
-        kt, kd = jax.random.split(k)
-        ter = T.rough(kt, extent=(-2.0, 14.0, -1.0, 1.0), sigma=sig, correlation_length=ell)
-        truth, inputs = SV.simulate_drive(kd, ter, vehicle, drive)
-        return truth, inputs, SV.ground_height_along(ter, 0.0, 0.0)
-
-    truth, inputs, z0 = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(15), 6))
-    prior = V.default_prior(vehicle, **V.roughness_prior_sigmas(vehicle, sig, ell))
-    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
-                       **V.roughness_config(sig, ell))
-    params = V.roughness_noise(sig, ell)
-    out = jax.jit(jax.vmap(lambda i, z: V.vertical_filter(
-        params, i, vehicle, prior._replace(z_front=z), cfg)))(inputs, z0)
+    drive, _, truth, out = rough_six
     err = np.asarray(out.mean[..., 0] - truth.theta_r)
     sd = np.sqrt(np.asarray(out.var[..., 0]))
     lost = np.asarray(V.lost_track(err, sd, drive.dt).lost)
     np.testing.assert_array_equal(np.flatnonzero(lost), [])      # was [4], before [0, 1, 2, 4, 5]
-    kept = np.arange(6) >= 0                                     # all six (was all but 4)
-    assert np.rad2deg(np.sqrt(np.mean(err[kept] ** 2))) < 0.7    # 0.62
-    assert np.rad2deg(np.max(np.abs(err[kept]))) < 1.5           # 1.37
-    assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.9          # 0.82 (0.72 before, was 1.22)
-    assert np.rad2deg(np.max(np.abs(err))) < 2.3                 # 2.12 (1.63 before, was 2.90)
+    assert np.rad2deg(np.sqrt(np.mean(err ** 2))) < 0.7          # 0.596 (0.598 before the gap bridge)
+    assert np.rad2deg(np.max(np.abs(err))) < 1.5                 # 1.31 (1.27; was 2.90)
 
 
-def test_rough_ground_profile_bridges_the_never_written_cells():
-    """Four seeded 24 s rough drives (sigma 3 cm, length 0.3 m): the final ground profile
-    against the truth on the written cells. Before issue 15's seventh pass the front wheel
-    was dead-reckoned level over the cells the lasers never wrote (the start gap up to the
-    first laser hit, the lee of the crests) and never re-aligned with the cell it entered:
-    profile RMS 0.162 m (0.290, 0.056, 0.040, 0.127 per drive), front-wheel height error at
-    the end up to 0.54 m. Bridged by the line between the written cells around each gap
-    (``FilterConfig.gap_cells``): 0.078 m (0.045, 0.047, 0.028, 0.141; the last is the IMU
-    bias error, unobservable on a rough start, tilting the whole profile), at most 0.23 m.
-    The flat-ground baseline (the start height) is 0.040 m here."""
-    vehicle = V.Vehicle()
-    drive = SV.DriveConfig(duration=24.0)
-    sig, ell = 0.03, 0.3
-
-    def one(k):
-        kt, kd = jax.random.split(k)
-        ter = T.rough(kt, extent=(-2.0, 16.0, -1.0, 1.0), sigma=sig, correlation_length=ell)
-        truth, inputs = SV.simulate_drive(kd, ter, vehicle, drive)
-        return ter, truth, inputs, SV.ground_height_along(ter, 0.0, 0.0)
-
-    ter, truth, inputs, z0 = jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(7), 4))
-    prior = V.default_prior(vehicle, **V.roughness_prior_sigmas(vehicle, sig, ell))
-    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
-                       **V.roughness_config(sig, ell))
-    out = jax.jit(jax.vmap(lambda i, z: V.vertical_filter(
-        V.roughness_noise(sig, ell), i, vehicle, prior._replace(z_front=z), cfg)))(inputs, z0)
+def test_rough_ground_profile_bridges_the_never_written_cells(rough_six):
+    """The six rough drives' final ground profile against the truth on the written cells.
+    Before issue 15's seventh pass the front wheel was dead-reckoned level over the cells the
+    lasers never wrote (the start gap up to the first laser hit, the lee of the crests) and
+    never re-aligned with the cell it entered: profile RMS 0.169 m (median drive 0.165), the
+    front-wheel height error at the end up to 0.69 m (``gap_cells=0, own_drift=False``).
+    Bridged by the line between the written cells around each gap
+    (``FilterConfig.gap_cells``): 0.073 m (median 0.072; what is left is mostly the IMU bias
+    error, unobservable on a rough start, tilting the whole profile), at most 0.18 m."""
+    _, ter, truth, out = rough_six
     gx = np.asarray(out.grid.x)
     zt = np.asarray(jax.vmap(lambda t, x: SV.ground_height_along(t, x, 0.0))(ter, jnp.asarray(gx)))
     cells = (np.asarray((out.grid.writer >= 0) & (out.grid.step >= 0)) & (gx >= 0.0)
              & (gx <= np.asarray(out.x_front[:, -1:])))
     err = np.where(cells, np.asarray(out.grid.z) - zt, 0.0)
     per_drive = np.sqrt(np.sum(err ** 2, axis=1) / np.sum(cells, axis=1))
-    assert np.sqrt(np.sum(err ** 2) / np.sum(cells)) < 0.10          # 0.078 (was 0.162)
-    assert np.median(per_drive) < 0.06                                 # 0.046 (was 0.091)
-    assert np.max(np.abs(np.asarray(out.z_front[:, -1] - truth.z_front[:, -1]))) < 0.35  # 0.23
+    assert np.sqrt(np.sum(err ** 2) / np.sum(cells)) < 0.11          # 0.073 (was 0.169)
+    assert np.median(per_drive) < 0.11                                 # 0.072 (was 0.165)
+    assert np.max(np.abs(np.asarray(out.z_front[:, -1] - truth.z_front[:, -1]))) < 0.35  # 0.18 (was 0.69)
     assert np.all(np.isfinite(np.asarray(out.mean)))
 
 

@@ -516,3 +516,31 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
 
 FOOTPRINT_OLD_ANEES = 0.4804646223800676
 FOOTPRINT_NEW_ANEES = 0.5294467560671597
+
+
+def test_nees_leaves_out_the_states_without_a_truth():
+    """A NaN truth (a beam that meets nothing) is left out: the NEES is the marginal
+    ``e_S^T P_SS^-1 e_S`` over the defined states (NumPy reference), and the truth of such a
+    step is NaN in exactly its laser's three ground states."""
+    from jaxsam.vertical._filter import _nees
+
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(11, 11))
+    P = A @ A.T + 0.1 * np.eye(11)
+    x, truth = rng.normal(size=11), rng.normal(size=11)
+    S = np.array([0, 1, 2, 3, 4, 8, 9, 10])
+    e = (x - truth)[S]
+    ref = e @ np.linalg.solve(P[np.ix_(S, S)], e)
+    t_nan = truth.copy()
+    t_nan[5:8] = np.nan
+    assert float(_nees(jnp.asarray(x), jnp.asarray(P), jnp.asarray(t_nan))) == pytest.approx(ref, rel=1e-10)
+    full = (x - truth) @ np.linalg.solve(P, x - truth)
+    assert float(_nees(jnp.asarray(x), jnp.asarray(P), jnp.asarray(truth))) == pytest.approx(full, rel=1e-10)
+
+    truth_run, _ = SV.simulate_drive(jax.random.PRNGKey(0), T.flat(), V.Vehicle(),
+                                     SV.DriveConfig(duration=1.0), n_steps_ray=64)
+    no_hit = truth_run._replace(ranges=truth_run.ranges.at[3, 1].set(jnp.inf))
+    xt = np.asarray(SV.truth_states(no_hit))
+    assert np.isnan(xt[3, [M.i_d(1), M.i_h(1), M.i_s(1)]]).all()
+    assert np.isfinite(np.delete(xt, [M.i_d(1), M.i_h(1), M.i_s(1)], axis=1)).all()
+    assert np.isfinite(np.delete(xt, 3, axis=0)).all()

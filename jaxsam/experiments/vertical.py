@@ -14,8 +14,10 @@ flat-ground and IMU-only baselines, and writes
 - ``metrics.json``: ``ground_rmse_ekf``, ``ground_rmse_flat``, ``ground_rmse_imu`` (m, RMS
   over all runs of the final ground profile against the truth, on the cells from the start
   to the last front-wheel position), ``pitch_rmse_ekf``, ``pitch_rmse_imu`` (deg, over all
-  steps and runs), ``anees`` (time mean of the per-step ANEES, normalised by the state size)
-  and ``anees_bounds`` (its per-step two-sided 95% bounds), plus extras (medians,
+  steps and runs), ``anees`` (time mean of the per-step ANEES, normalised by the state size;
+  a ground element whose beam meets nothing has no truth and is left out of that step's
+  NEES and its size) and ``anees_bounds`` (its per-step two-sided 95% bounds with every
+  state defined), plus extras (medians,
   fraction of steps inside the bounds, flat-ground pitch, timings, flags), and
   ``lost_track_fraction``: the fraction of runs whose pitch error stays beyond 3 sigma or
   2 deg for more than 1 s (:func:`jaxsam.vertical.lost_track`), with ``reinit_per_run``
@@ -162,12 +164,18 @@ def run(args) -> int:
     p_flat = float(np.sqrt(np.nanmean((np.asarray(flat.pitch) - th_true) ** 2))) * deg
 
     # ---- consistency: ANEES over time with its chi-square bounds
+    # (a ground element whose beam meets nothing has no truth: the NEES leaves it out and
+    # each step's ANEES is normalised by the states it covers, est.nees_dof)
     n = x_true.shape[-1]
-    nees = np.asarray(est.nees)
-    anees_t = nees.mean(axis=0) / n
+    nees, dof = np.asarray(est.nees), np.asarray(est.nees_dof).astype(float)
+    dof_t = dof.sum(axis=0)
+    anees_t = nees.sum(axis=0) / dof_t
     lo, hi = (float(chi2_quantile(p, N * n)) / (N * n) for p in (0.025, 0.975))
-    inside = float(np.mean((anees_t >= lo) & (anees_t <= hi)))
-    per_run = nees.mean(axis=1) / n
+    bounds_t = {int(k): [float(chi2_quantile(p, int(k))) / k for p in (0.025, 0.975)]
+                for k in np.unique(dof_t)}
+    lo_t, hi_t = (np.array([bounds_t[int(k)][j] for k in dof_t]) for j in (0, 1))
+    inside = float(np.mean((anees_t >= lo_t) & (anees_t <= hi_t)))
+    per_run = nees.sum(axis=1) / dof.sum(axis=1)
     fl = est.flags
     labels = V.group_labels(vehicle.n_lasers)
     sd_th = np.sqrt(np.asarray(est.var[..., V._model.I_THETA_R]))
@@ -187,6 +195,7 @@ def run(args) -> int:
         "anees_runs_median": float(np.median(per_run)),
         "anees_runs_fraction_below_2": float(np.mean(per_run < 2.0)),
         "state_size": n,
+        "nees_states_defined_fraction": float(dof.sum() / (dof.size * n)),
         "irregularities_per_run": np.asarray(fl.irregular).sum(axis=(1, 2)).mean(),
         "skipped_per_run": dict(zip(labels, np.asarray(fl.skipped).sum(axis=1).mean(0).tolist())),
         "lost_track_fraction": float(np.mean(np.asarray(lt.lost))),
@@ -226,7 +235,7 @@ def run(args) -> int:
     save_figure(fig, out / "fig17_ground_profile.png")
     plt.close(fig)
     fig, ax = plt.subplots(figsize=(9, 3.2))
-    plot_anees_over_time(ax, t, nees, n, (lo, hi))
+    plot_anees_over_time(ax, t, nees / dof * n, n, (lo, hi))
     save_figure(fig, out / "anees.png")
     plt.close(fig)
     log(f"wrote {out}/metrics.json, fig16_pitch.png, fig17_ground_profile.png, anees.png")

@@ -242,14 +242,20 @@ def truth_states(truth: VerticalTruth) -> Float[Array, "T n"]:
     """The true filter state per step, in the order of ``jaxsam.vertical.state_names``.
 
     Ground states are where the true beam meets the ground, relative to the true
-    front-wheel contact (``h``) and along x from it (``d``).
+    front-wheel contact (``h``) and along x from it (``d``); NaN (undefined) at the steps
+    where the beam meets nothing within range, which the filter's NEES leaves out
+    (``FilterOutput.nees_dof``). (They were the laser's own position there: on rough ground,
+    where 0.3% of the ground states have no return, that put the CLI's ANEES at 255 instead of
+    78, 200 runs.)
     """
     T, nl = truth.hit_x.shape
     cols = [truth.theta_r, truth.omega_r, truth.theta_s, truth.omega_s,
             jnp.broadcast_to(truth.bias, (T,))]
     for i in range(nl):
-        cols += [truth.hit_x[:, i] - truth.x_front, truth.hit_z[:, i] - truth.z_front,
-                 truth.hit_slope[:, i]]
+        hit = jnp.isfinite(truth.ranges[:, i])
+        cols += [jnp.where(hit, c, jnp.nan) for c in
+                 (truth.hit_x[:, i] - truth.x_front, truth.hit_z[:, i] - truth.z_front,
+                  truth.hit_slope[:, i])]
     return jnp.stack(cols, axis=1)
 
 

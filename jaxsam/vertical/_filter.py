@@ -355,7 +355,12 @@ class FilterOutput(NamedTuple):
             rows (the rear-wheel and grid rows re-read the filter's own map).
         nis: ``(T, G)`` NIS per group on the final pass, after the robust inflation
             (0 where unused).
-        nees: ``(T,)`` NEES against ``truth`` if given, else ``None``.
+        nees: ``(T,)`` NEES against ``truth`` if given, else ``None``: over the states whose
+            truth is finite (a NaN truth is undefined, e.g. the ground element of a beam that
+            meets nothing, :func:`jaxsam.simulation.vertical.truth_states`), the marginal
+            ``e_S^T P_SS^-1 e_S``.
+        nees_dof: ``(T,)`` how many states that NEES covers (``n`` with a full truth), or
+            ``None``.
         flags: :class:`Flags`.
         grid: the final :class:`Grid` (the estimated ground profile).
     """
@@ -373,6 +378,7 @@ class FilterOutput(NamedTuple):
     nees: Array | None
     flags: Flags
     grid: Grid
+    nees_dof: Array | None = None
 
 
 class FilterState(NamedTuple):
@@ -806,7 +812,9 @@ def _store(state: FilterState, write: Array, k, vehicle: Vehicle, cfg: FilterCon
 
 
 def _nees(x, P, truth):
-    """``e^T P^-1 e`` through the Cholesky factor of the correlation matrix
+    """``e_S^T P_SS^-1 e_S`` over the states ``S`` whose ``truth`` is finite (all of them
+    with a full truth; the others' rows and columns are replaced by the identity and their
+    error by 0, which gives the marginal exactly), through the Cholesky factor of the correlation matrix
     ``D^-1 P D^-1`` (``D = sqrt(diag P)``; 1e-12 added to its unit diagonal). Where that
     factorisation fails, P is indefinite beyond round-off (seen once in 240000 steps: rough
     ground, 200 runs, run 68, step 1195) and 1e-3 is added instead, so one such step does
@@ -816,10 +824,11 @@ def _nees(x, P, truth):
     against 1.15 s with the Cholesky factor) for the same ANEES to 5 digits; P is positive
     definite by construction (Joseph update, 1e-12 I added each step), and the
     normalisation keeps the factorisation well conditioned across the states' scales."""
-    e = x - truth
+    known = jnp.isfinite(truth)
+    e = jnp.where(known, x - jnp.where(known, truth, 0.0), 0.0)
     dinv = 1.0 / jnp.sqrt(jnp.diag(P))
-    C = P * dinv[:, None] * dinv[None, :]
     eye = jnp.eye(P.shape[0])
+    C = jnp.where(known[:, None] & known[None, :], P * dinv[:, None] * dinv[None, :], eye)
 
     def q(jitter):
         L = jnp.linalg.cholesky(C + jitter * eye)
@@ -860,6 +869,7 @@ def filter_step(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig, state:
                z_front=state.z_front, ground_z=state.z_front + state.mean[M.i_h(np.arange(nl))],
                nll=nll, nll_s=nll_s, nis=jnp.where(gvalid, g.nis2 / g.lam, 0.0),
                nees=None if truth is None else _nees(state.mean, state.cov, truth),
+               nees_dof=None if truth is None else jnp.sum(jnp.isfinite(truth)),
                used=gvalid, invalid=~gvalid & ~skipped, gated=gvalid & (g.nis1 > k),
                skipped=skipped, inflated=beyond, irregular=(g.irregular > 0.5) | reinit,
                grazing=rng_ok & ~beam_ok, jump=jump, reinit=lost)
@@ -929,7 +939,8 @@ def vertical_filter(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,
                         x_front=out["x_front"], z_front=out["z_front"], ground_z=out["ground_z"],
                         nll=jnp.sum(out["nll"]), nll_steps=out["nll"],
                         nll_sensors=jnp.sum(out["nll_s"]), nis=out["nis"],
-                        nees=out["nees"], flags=flags, grid=_grid.unpack(final.grid))
+                        nees=out["nees"], flags=flags, grid=_grid.unpack(final.grid),
+                        nees_dof=out["nees_dof"])
 
 
 def innovation_nll(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,

@@ -78,7 +78,7 @@ def run(args) -> int:
 
     import jaxsam  # noqa: F401  (float64)
     from .. import vertical as V
-    from ..montecarlo.chi2 import chi2_quantile
+    from ..montecarlo.metrics import chi2_per_dof_bounds
     from ..simulation import vertical as SV
 
     if args.runs < 1:
@@ -170,9 +170,8 @@ def run(args) -> int:
     nees, dof = np.asarray(est.nees), np.asarray(est.nees_dof).astype(float)
     dof_t = dof.sum(axis=0)
     anees_t = nees.sum(axis=0) / dof_t
-    lo, hi = (float(chi2_quantile(p, N * n)) / (N * n) for p in (0.025, 0.975))
-    bounds_t = {int(k): [float(chi2_quantile(p, int(k))) / k for p in (0.025, 0.975)]
-                for k in np.unique(dof_t)}
+    lo, hi = chi2_per_dof_bounds(N * n)
+    bounds_t = {k: chi2_per_dof_bounds(k) for k in np.unique(dof_t).astype(int)}
     lo_t, hi_t = (np.array([bounds_t[int(k)][j] for k in dof_t]) for j in (0, 1))
     inside = float(np.mean((anees_t >= lo_t) & (anees_t <= hi_t)))
     per_run = nees.sum(axis=1) / dof.sum(axis=1)

@@ -602,14 +602,16 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     J = jax.jacfwd(lambda v: f(v)[0])(xw)
     moved = jnp.stack([x_pred[M.i_d(i)] + dx - x[M.i_d(i)] for i in range(nl)])
     # the footprint's along-ground length: range / sin(incidence) per radian of beam
-    th2, ts2 = x_pred[M.I_THETA_R], x_pred[M.I_THETA_S]
-    spot = []
-    for i in range(nl):
-        rng_i = M.laser_vector(vehicle, th2, ts2, x_pred[M.i_d(i)], x_pred[M.i_h(i)], i)[0]
-        sin_i = jnp.maximum(jnp.sin(M.incidence(vehicle, th2, x_pred[M.i_s(i)], i)),
-                            np.sin(cfg.min_incidence))
-        spot.append(jnp.abs(rng_i) / sin_i)
-    fp = None if cfg.footprint is None else cfg.footprint * jnp.stack(spot)
+    fp = None
+    if cfg.footprint is not None:
+        th2, ts2 = x_pred[M.I_THETA_R], x_pred[M.I_THETA_S]
+        spot = []
+        for i in range(nl):
+            rng_i = M.laser_vector(vehicle, th2, ts2, x_pred[M.i_d(i)], x_pred[M.i_h(i)], i)[0]
+            sin_i = jnp.maximum(jnp.sin(M.incidence(vehicle, th2, x_pred[M.i_s(i)], i)),
+                                np.sin(cfg.min_incidence))
+            spot.append(jnp.abs(rng_i) / sin_i)
+        fp = cfg.footprint * jnp.stack(spot)
     Gs = J[:, n:] * M.process_noise_std(params, u, moved, dz_var, alpha_var, fp)[None, :]
     P_pred = J[:, :n] @ P @ J[:, :n].T + Gs @ Gs.T
     new = state._replace(mean=x_pred, cov=0.5 * (P_pred + P_pred.T), x_front=xf2,

@@ -118,6 +118,23 @@ def test_terrain_constructor_errors():
         T.combine(T.flat((0, 1, 0, 1)), T.flat((0, 2, 0, 1)))
 
 
+def test_terrain_built_inside_jit_from_a_captured_terrain():
+    # A Terrain made under jit from a captured (concrete) one, e.g. the corridor tilted by a
+    # traced angle per Monte Carlo run: the origin check must not turn a traced value into a
+    # bool (it raised TracerBoolConversionError); the result equals the eager construction.
+    base = T.Terrain(jnp.zeros((5, 3)), jnp.array([-1.0, -1.0]), 0.5)
+    xs, _ = T.node_coordinates(base)
+
+    def tilted(angle):
+        heights = base.heights - jnp.tan(angle) * xs[:, None]
+        return T.height_at(T.Terrain(heights, base.origin, base.resolution), jnp.array([[0.7, 0.0]]))
+
+    got = jax.jit(jax.vmap(tilted))(jnp.array([0.0, 0.01, -0.02]))
+    np.testing.assert_allclose(np.asarray(got)[:, 0], -np.tan([0.0, 0.01, -0.02]) * 0.7, atol=1e-12)
+    with pytest.raises(ValueError, match="origin contains NaN"):
+        T.Terrain(jnp.zeros((5, 3)), jnp.array([np.nan, 0.0]), 0.5)
+
+
 def test_corridor_profile_shape():
     x = jnp.linspace(-2.0, 38.0, 4001)
     z = T.corridor_profile(x)

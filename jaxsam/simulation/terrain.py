@@ -85,9 +85,9 @@ class Terrain(eqx.Module):
             raise ValueError(f"Terrain resolution must be a scalar, got shape {resolution.shape}")
         if _is_concrete(resolution) and not float(resolution) > 0:
             raise ValueError(f"Terrain resolution must be > 0 m, got {float(resolution)}")
-        if _is_concrete(heights) and not bool(jnp.all(jnp.isfinite(heights))):
+        if _is_concrete(heights) and not np.isfinite(np.asarray(heights)).all():
             raise ValueError("Terrain heights contain NaN or inf")
-        if _is_concrete(origin) and not bool(jnp.all(jnp.isfinite(origin))):
+        if _is_concrete(origin) and not np.isfinite(np.asarray(origin)).all():
             raise ValueError("Terrain origin contains NaN or inf")
         self.heights = heights
         self.origin = origin

@@ -69,8 +69,10 @@ def test_experiment_writes_metrics_and_figures(tmp_path, scenario):
                  "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())["metrics"]
     for k in ("ground_rmse_ekf", "ground_rmse_flat", "ground_rmse_imu", "pitch_rmse_ekf",
-              "pitch_rmse_imu", "anees", "anees_bounds", "lost_track_fraction"):
+              "pitch_rmse_imu", "anees", "anees_bounds", "lost_track_fraction",
+              "nees_by_state", "start_tilt_sigma_deg"):
         assert k in m, k
+    assert set(m["nees_by_state"]) == set(V.state_names(2)) and m["start_tilt_sigma_deg"] == 0.0
     assert len(m["anees_bounds"]) == 2 and m["anees_bounds"][0] < 1.0 < m["anees_bounds"][1]
     assert m["pitch_rmse_ekf"] < m["pitch_rmse_imu"]
     assert m["lost_track_fraction"] == 0.0
@@ -88,3 +90,36 @@ def test_cli_noise_override_replaces_one_sigma_and_names_bad_input():
                       ("slope=abc", "not a number"), ("slope=-1", "> 0"), ("slope=nan", "> 0")]:
         with pytest.raises(SystemExit, match=msg):
             _override_noise(base, [spec])
+
+
+def test_tilted_world_moves_the_start_pitch_and_keeps_the_sensor_draws(drive):
+    # terrain.tilted shears the corridor by -tan(d) x about the start: the start patch is level,
+    # so the wheel line, the body at rest and the IMU at rest all move by exactly d; the
+    # ground-relative geometry (ranges, suspension) is that of the level world to O(d^2)
+    vehicle, cfg, (truth, inputs), _, _ = drive
+    d = 0.3 * M.DEG
+    t2, i2 = jax.jit(lambda k: SV.simulate_drive(
+        k, T.tilted(T.corridor(), d, cfg.x_start), vehicle, cfg))(jax.random.PRNGKey(5))
+    rest = np.asarray(inputs.dx) == 0
+    np.testing.assert_allclose(np.asarray(t2.alpha - truth.alpha)[rest], d, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(t2.theta_r - truth.theta_r)[rest], d, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(i2.imu_pitch - inputs.imu_pitch)[rest], d, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(t2.theta_s), np.asarray(truth.theta_s), atol=1e-4 * M.DEG)
+    np.testing.assert_allclose(np.asarray(i2.ranges), np.asarray(inputs.ranges), atol=2e-4)
+    assert float(t2.bias) == float(truth.bias)
+    np.testing.assert_allclose(
+        T.height_gradient(T.tilted(T.flat(), d), jnp.array([[3.0, 0.0]]))[0, 0], -np.tan(d),
+        atol=1e-12)
+
+
+def test_cli_start_tilt_takes_the_prior_sigma_or_degrees_and_names_bad_input():
+    from jaxsam.experiments.vertical import _start_tilt_sigma
+    vehicle = V.Vehicle()
+    prior = V.default_prior(vehicle)
+    np.testing.assert_allclose(_start_tilt_sigma("prior", prior),
+                               np.arctan(np.sqrt(2.0) * 0.002 / vehicle.wheel_dist), rtol=1e-12)
+    assert _start_tilt_sigma("0.5", prior) == pytest.approx(0.5 * M.DEG)
+    assert _start_tilt_sigma("0", prior) == 0.0
+    for spec, msg in [("abc", "degrees or 'prior'"), ("-1", ">= 0"), ("nan", ">= 0")]:
+        with pytest.raises(SystemExit, match=msg):
+            _start_tilt_sigma(spec, prior)

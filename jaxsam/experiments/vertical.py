@@ -21,7 +21,14 @@ flat-ground and IMU-only baselines, and writes
   fraction of steps inside the bounds, flat-ground pitch, timings, flags), and
   ``lost_track_fraction``: the fraction of runs whose pitch error stays beyond 3 sigma or
   2 deg for more than 1 s (:func:`jaxsam.vertical.lost_track`), with ``reinit_per_run``
-  (the filter's own lost-track re-initialisations).
+  (the filter's own lost-track re-initialisations), ``nees_by_state`` (each state's mean
+  ``e^2 / P`` over runs and steps) and ``start_tilt_sigma_deg``.
+
+``--start-tilt`` tilts the whole world of each run by a random angle about the start (std in
+degrees, or ``prior``: the filter prior's wheel-line sigma). The scenarios are level at the
+start, while the prior allows the start patch a tilt; a NEES test assumes the truth drawn
+from the prior, which ``--start-tilt prior`` does (the sensor draws stay those of the level
+runs).
 """
 
 from __future__ import annotations
@@ -47,6 +54,11 @@ def add_arguments(parser):
                         help="override one filter noise sigma of jaxsam.vertical.NoiseParams "
                              "(SI units, after the scenario's defaults; repeatable), e.g. "
                              "--noise slope=0.011")
+    parser.add_argument("--start-tilt", default="0", metavar="DEG|prior",
+                        help="std (deg) of a random tilt of the whole world per run, about the "
+                             "start; 'prior' = the filter prior's wheel-line sigma (the truth "
+                             "drawn from the prior, as a NEES test assumes; default 0: the "
+                             "scenario as built, level at the start)")
     parser.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     parser.add_argument("--out", default="jaxsam-vertical", help="output folder")
 
@@ -69,6 +81,21 @@ def _override_noise(params, specs):
     return params
 
 
+def _start_tilt_sigma(spec, prior) -> float:
+    """``--start-tilt``: ``prior`` (the prior's wheel-line sigma, rad) or a std in degrees."""
+    from ..vertical import _model as M
+    if spec == "prior":
+        cov = np.asarray(prior.cov)
+        return float(np.sqrt(cov[M.I_THETA_R, M.I_THETA_R] - cov[M.I_THETA_S, M.I_THETA_S]))
+    try:
+        deg = float(spec)
+    except ValueError:
+        raise SystemExit(f"--start-tilt {spec!r}: expected a std in degrees or 'prior'") from None
+    if not (np.isfinite(deg) and deg >= 0):
+        raise SystemExit(f"--start-tilt {spec!r}: the std must be finite and >= 0 deg")
+    return deg * np.pi / 180.0
+
+
 def run(args) -> int:
     import jax
     import jax.numpy as jnp
@@ -80,6 +107,7 @@ def run(args) -> int:
     from .. import vertical as V
     from ..montecarlo.metrics import chi2_per_dof_bounds
     from ..simulation import vertical as SV
+    from ..simulation.terrain import tilted
 
     if args.runs < 1:
         raise SystemExit("--runs must be >= 1")
@@ -100,20 +128,24 @@ def run(args) -> int:
     N, T = args.runs, drive.n_steps
     log(f"{args.scenario}: {N} runs x {T} steps of {drive.dt} s ({args.duration} s drive)")
 
+    prior = V.default_prior(vehicle, x_front=drive.x_start, **V.roughness_prior_sigmas(vehicle, ts, tl))
+    sigma_tilt = _start_tilt_sigma(args.start_tilt, prior)
     keys = jax.random.split(k_runs, N)
     kt = jax.random.split(k_ter, N)
     terrains = jax.vmap(terrain_of)(kt) if rough else None   # rough: one terrain per run
+    # the world's tilt per run (its own key: the sensor draws are those of --start-tilt 0)
+    tilts = sigma_tilt * jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 7), ()))(keys)
 
-    def sim_one(k, kk):
-        ter = terrain_of(kk) if rough else terrain
+    def sim_one(k, kk, tilt):
+        ter = tilted(terrain_of(kk) if rough else terrain, tilt, drive.x_start)
         tr, inp = SV.simulate_drive(k, ter, vehicle, drive)
         return tr, inp, SV.ground_height_along(ter, drive.x_start, y)
 
     with Timer() as t_sim:
-        truth, inputs, z_start = jax.jit(jax.vmap(sim_one))(keys, kt)
+        truth, inputs, z_start = jax.jit(jax.vmap(sim_one))(keys, kt, tilts)
         jax.block_until_ready(inputs)
-    log(f"simulated in {t_sim.s:.1f} s")
-    prior = V.default_prior(vehicle, x_front=drive.x_start, **V.roughness_prior_sigmas(vehicle, ts, tl))
+    log(f"simulated in {t_sim.s:.1f} s" + (f" (world tilted per run, std {sigma_tilt * 180 / np.pi:.3f} deg)"
+                                          if sigma_tilt > 0 else ""))
     cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior,
                        grid_resolution=0.05, **V.roughness_config(ts, tl))
     params = _override_noise(V.roughness_noise(ts, tl), args.noise)
@@ -140,6 +172,7 @@ def run(args) -> int:
             terrains, jnp.asarray(gx)))
     else:
         z_true = np.asarray(SV.ground_height_along(terrain, jnp.asarray(gx), y))
+    z_true = z_true - np.tan(np.asarray(tilts))[:, None] * (gx - drive.x_start)   # as tilted()
     written_ekf = np.asarray((est.grid.writer >= 0) & (est.grid.step >= 0))
     written_imu = np.asarray((imu.grid.writer >= 0) & (imu.grid.step >= 0))
     x_end = np.asarray(est.x_front[:, -1])[:, None]
@@ -181,6 +214,10 @@ def run(args) -> int:
     lt = V.lost_track(th_ekf - th_true, sd_th, drive.dt)
     lt_deg = V.lost_track(th_ekf - th_true, sd_th, drive.dt, n_sigma=np.inf)
     lt_sig = V.lost_track(th_ekf - th_true, sd_th, drive.dt, max_error=np.inf)
+    # each state's normalised squared error e^2 / P, mean over runs and steps (defined truth)
+    z2 = (np.asarray(est.mean) - np.asarray(x_true)) ** 2 / np.asarray(est.var)
+    nees_by_state = dict(zip(V.state_names(vehicle.n_lasers),
+                             np.nanmean(z2.reshape(-1, n), axis=0).tolist()))
 
     metrics = {
         "scenario": args.scenario, "runs": N, "steps": T, "dt": drive.dt,
@@ -194,6 +231,8 @@ def run(args) -> int:
         "anees_runs_median": float(np.median(per_run)),
         "anees_runs_fraction_below_2": float(np.mean(per_run < 2.0)),
         "state_size": n,
+        "nees_by_state": nees_by_state,
+        "start_tilt_sigma_deg": sigma_tilt * 180.0 / np.pi,
         "nees_states_defined_fraction": float(dof.sum() / (dof.size * n)),
         "irregularities_per_run": np.asarray(fl.irregular).sum(axis=(1, 2)).mean(),
         "skipped_per_run": dict(zip(labels, np.asarray(fl.skipped).sum(axis=1).mean(0).tolist())),

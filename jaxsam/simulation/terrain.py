@@ -41,6 +41,7 @@ __all__ = [
     "posts_and_trees",
     "ditch",
     "combine",
+    "tilted",
     "height_at",
     "height_gradient",
     "ground_truth_slope",
@@ -458,3 +459,14 @@ def combine(*terrains: Terrain, op: str = "sum") -> Terrain:
     else:
         raise ValueError(f"combine: unknown op {op!r}; use 'sum' or 'max'")
     return Terrain(h, ref.origin, ref.resolution)
+
+
+def tilted(terrain: Terrain, angle, pivot_x: float = 0.0) -> Terrain:
+    """``terrain`` on a plane tilted by ``angle`` (rad) about the line ``x = pivot_x``:
+    heights ``- tan(angle) (x - pivot_x)``, so a positive angle runs downhill along +x (the
+    vertical filter's pitch sign, nose down). jit-, vmap- and grad-able in ``angle``; e.g. a
+    Monte Carlo start drawn from the filter's prior of the wheel-line pitch, where the world
+    is otherwise level at the start (``jaxsam vertical --start-tilt``)."""
+    xs, _ = node_coordinates(terrain)
+    heights = terrain.heights - jnp.tan(angle) * (xs - pivot_x)[:, None]
+    return Terrain(heights, terrain.origin, terrain.resolution)

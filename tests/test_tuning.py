@@ -228,6 +228,18 @@ def test_linear_logdet_of_dense_system_matches_numpy(tiny):
                                rtol=1e-8, atol=1e-12 * np.abs(np.linalg.inv(np.asarray(Hj))).max())
 
 
+def test_tune_backtracks_on_a_stiff_loss_instead_of_restarting_forever():
+    # curvature 300 against BFGS's identity start: the first step needs ~6 halvings of its
+    # line search. Restarting the model every 3 rejections (as before) cut every search
+    # short: tune never left y = 0 in 60 steps. Now it converges to the NumPy solution.
+    A = jnp.array([[300.0, 40.0], [40.0, 50.0]])
+    data = jnp.tile(jnp.array([1.0, -2.0]), (2, 1))
+    res = tune(lambda p, d: 0.5 * (p["y"] - d) @ A @ (p["y"] - d), {"y": jnp.zeros(2)}, data,
+               max_steps=60, verbose=False)
+    assert res.converged and res.num_steps < 60
+    np.testing.assert_allclose(np.asarray(res.params["y"]), [1.0, -2.0], atol=1e-5)
+
+
 def test_tune_takes_descent_steps_and_validates(tiny):
     # a one-parameter quadratic through tune's BFGS: converges to the minimum
     data = {"a": jnp.array([1.0, 2.0, 3.0])}

@@ -30,7 +30,10 @@ def setup():
     cfg = V.config_for(runs["flat"][1], vehicle, prior)
     filt = jax.jit(lambda p, inputs, truth: V.vertical_filter(p, inputs, vehicle, prior, cfg,
                                                               truth=truth))
-    return dict(vehicle=vehicle, prior=prior, cfg=cfg, runs=runs, filt=filt, terrain=step)
+    # the prior of the pinned figures' time: level ground ahead, independent of the start pitch
+    prior_old = V.default_prior(vehicle, ground_follows_patch=False)
+    return dict(vehicle=vehicle, prior=prior, prior_old=prior_old, cfg=cfg, runs=runs, filt=filt,
+                terrain=step)
 
 
 def test_filter_runs_and_is_consistent_on_flat_ground(setup):
@@ -460,10 +463,11 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     the value of the two-factorisation implementation (0c02cda): the fourth pass made both
     faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number. (With the
     footprint of that time, ``NoiseParams.pseudo`` a step: ``FilterConfig(footprint=None)``,
-    and the crossings of that time: ``gap_cells=0, own_drift=False``.)"""
+    and the crossings of that time: ``gap_cells=0, own_drift=False``, and its prior:
+    ``ground_follows_patch=False``.)"""
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
-    vehicle, prior = setup["vehicle"], setup["prior"]
+    vehicle, prior = setup["vehicle"], setup["prior_old"]
     cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None,
                        gap_cells=0, own_drift=False)
     out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
@@ -483,7 +487,8 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     the direction each laser measures. ``process_noise_std`` takes it per laser; on the
     seeded flat drive the filter's time-mean NEES/n rises from OLD to NEW (below 1: the
     walks of the states the flat truth does not have) and the pitch error stays within 2%.
-    (The crossings of that time: ``gap_cells=0, own_drift=False``, issue 15's seventh pass.)"""
+    (The crossings of that time: ``gap_cells=0, own_drift=False``, issue 15's seventh pass;
+    the prior of that time: ``ground_follows_patch=False``, the ninth.)"""
     assert V.FilterConfig().footprint == 4e-5
     params = V.NoiseParams()
     u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
@@ -501,7 +506,7 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     np.testing.assert_allclose(spot, [0.6 / np.sin(25 * DEG) ** 2, 0.7 / np.sin(15 * DEG) ** 2])
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
-    prior = setup["prior"]
+    prior = setup["prior_old"]
     res = {}
     for fp in (None, 4e-5):
         cfg = V.config_for(inputs, vehicle, prior, footprint=fp, gap_cells=0, own_drift=False)

@@ -123,3 +123,35 @@ def test_cli_start_tilt_takes_the_prior_sigma_or_degrees_and_names_bad_input():
     for spec, msg in [("abc", "degrees or 'prior'"), ("-1", ">= 0"), ("nan", ">= 0")]:
         with pytest.raises(SystemExit, match=msg):
             _start_tilt_sigma(spec, prior)
+
+
+def test_prior_ground_follows_the_start_patch_as_a_tilted_world_does():
+    # default_prior(ground_follows_patch=True): h_i and s_i regress on the wheel line alpha
+    # with -d_i and -1, as the simulated truth of a tilted world does at the first step (the
+    # sensitivities by central differences in the tilt); their marginals are those of the
+    # independent prior plus alpha's share, and without the option the cross terms vanish
+    vehicle = V.Vehicle()
+    drive = SV.DriveConfig(duration=0.5)
+    d = 0.2 * M.DEG
+
+    def first_state(tilt):
+        tr, _ = SV.simulate_drive(jax.random.PRNGKey(2), T.tilted(T.corridor(), tilt, drive.x_start),
+                                  vehicle, drive, SV.SensorNoise(range=0.0, body=0.0))
+        x = SV.truth_states(tr)[0]
+        return x, tr.alpha[0]
+
+    (xp, ap), (xm, am) = jax.jit(first_state)(d), jax.jit(first_state)(-d)
+    sens = np.asarray((xp - xm) / (ap - am))
+    prior = V.default_prior(vehicle)
+    cov = np.asarray(prior.cov)
+    va = cov[M.I_THETA_R, M.I_THETA_R] - cov[M.I_THETA_S, M.I_THETA_S]
+    for i in range(vehicle.n_lasers):
+        for j in (M.i_h(i), M.i_s(i)):
+            assert cov[j, M.I_THETA_R] / va == pytest.approx(sens[j], rel=0.02, abs=1e-3)
+            assert cov[j, M.I_THETA_S] == 0.0
+    assert abs(sens[M.i_d(0)]) < 0.05 and cov[M.i_d(0), M.I_THETA_R] == 0.0
+    old = np.asarray(V.default_prior(vehicle, ground_follows_patch=False).cov)
+    h = [M.i_h(i) for i in range(vehicle.n_lasers)]
+    np.testing.assert_allclose(np.diag(cov)[h], np.diag(old)[h], rtol=1e-12)
+    assert np.count_nonzero(old - np.diag(np.diag(old))) == 4   # (theta_r, theta_s), (omega_r, omega_s)
+    assert np.all(np.linalg.eigvalsh(cov) > 0)

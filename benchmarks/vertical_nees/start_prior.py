@@ -7,9 +7,10 @@
 
 The drives are those of ``jaxsam vertical --scenario corridor --runs RUNS [--start-tilt
 prior]`` (same keys, same per-run tilt). For the level start and the prior-drawn one
-(library defaults), and the prior-drawn one with the abs-bias experiment, it records each
-state's NEES, theta_r's NEES over time, and the regression on the bias error of the
-front-wheel height error (truth, across runs) against the filter's own coefficient (acc[2]).
+(library defaults), the prior-drawn one with the prior of before (level ground ahead,
+``ground_follows_patch=False``) and with the abs-bias experiment, it records each state's
+NEES, theta_r's NEES over time, and the regression on the bias error of the front-wheel
+height error (truth, across runs) against the filter's own coefficient (acc[2]).
 """
 import json
 import sys
@@ -17,7 +18,7 @@ import sys
 import numpy as np
 
 
-def run(N, tilt_prior, cfgkw):
+def run(N, tilt_prior, cfgkw, priorkw=None):
     import jax
     import jax.numpy as jnp
     import jaxsam  # noqa: F401
@@ -30,7 +31,7 @@ def run(N, tilt_prior, cfgkw):
     terrain, y = SV.scenario_terrain("corridor", k_ter)
     vehicle = V.Vehicle()
     drive = SV.DriveConfig(duration=60.0, y=y)
-    prior = V.default_prior(vehicle, x_front=drive.x_start)
+    prior = V.default_prior(vehicle, x_front=drive.x_start, **(priorkw or {}))
     cov = np.asarray(prior.cov)
     sig = float(np.sqrt(cov[0, 0] - cov[2, 2])) if tilt_prior else 0.0
     keys = jax.random.split(k_runs, N)
@@ -59,7 +60,7 @@ def run(N, tilt_prior, cfgkw):
     ks = np.arange(40, e.shape[1], 20)
     reg = lambda a, b: float(np.cov(a, b)[0, 1] / np.var(b, ddof=1))  # noqa: E731
     return dict(
-        tilt_sigma_deg=sig * 180 / np.pi, cfg=repr(cfgkw), runs=N,
+        tilt_sigma_deg=sig * 180 / np.pi, cfg=repr(cfgkw), prior=repr(priorkw), runs=N,
         lost=float(np.mean(np.asarray(lt.lost))), lost_runs=np.flatnonzero(np.asarray(lt.lost)).tolist(),
         pitch_rmse_deg=float(np.sqrt(np.mean(e[..., 0] ** 2)) * 180 / np.pi),
         anees=float(np.mean(np.asarray(est.nees).sum(0) / np.asarray(est.nees_dof).sum(0))),
@@ -78,28 +79,30 @@ def plot(src, png):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     d = json.load(open(src))
-    lev, pri, fix = d["level"], d["prior"], d["prior_abs_bias"]
+    lev, old, pri, fix = d["level"], d["prior_old"], d["prior"], d["prior_abs_bias"]
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
     names = list(lev["nees_by_state"])
-    w = 0.27
+    w = 0.2
     for j, (r, lab) in enumerate([(lev, "level start (the scenario as built)"),
-                                  (pri, "start drawn from the prior"),
+                                  (old, "prior start, level ground ahead (before)"),
+                                  (pri, "prior start (library default)"),
                                   (fix, "prior start, abs-bias experiment")]):
-        ax[0].bar(np.arange(len(names)) + (j - 1) * w, [r["nees_by_state"][n] for n in names], w,
+        ax[0].bar(np.arange(len(names)) + (j - 1.5) * w, [r["nees_by_state"][n] for n in names], w,
                   label=f"{lab}: ANEES {r['anees']:.3f}, lost {r['lost']:.3f}")
     ax[0].axhline(1.0, color="k", lw=0.8)
     ax[0].set_xticks(np.arange(len(names)), names, rotation=45)
     ax[0].set_ylabel("mean e^2 / P over runs and steps")
     ax[0].set_title(f"(a) NEES by state, corridor, {lev['runs']} runs")
     ax[0].legend(fontsize=7)
-    for r, lab, c in [(pri, "library default", "C1"), (fix, "abs-bias experiment", "C2")]:
+    for r, lab, c in [(pri, "library default", "C2"), (fix, "abs-bias experiment", "C3")]:
         ax[1].plot(r["x"], r["dzf_db_filter"], color=c, label=f"filter's own coefficient acc[2], {lab}")
     ax[1].plot(pri["x"], pri["dzf_db_truth"], "k--", label="truth: regression across runs")
     ax[1].set_xlabel("front-wheel x (m)")
     ax[1].set_ylabel("d(front-wheel height error) / d(bias error)  (m/rad)")
     ax[1].set_title("(b) the map tilts with the pitch error")
     ax[1].legend(fontsize=7)
-    for r, lab, c in [(lev, "level start", "C0"), (pri, "prior start", "C1"), (fix, "prior start, abs-bias", "C2")]:
+    for r, lab, c in [(lev, "level start", "C0"), (old, "prior start, before", "C1"),
+                      (pri, "prior start", "C2"), (fix, "prior start, abs-bias", "C3")]:
         ax[2].plot(r["t"], r["nees_theta_r"], color=c, label=lab)
     ax[2].axhline(1.0, color="k", lw=0.8)
     ax[2].set_xlabel("t (s)")
@@ -115,8 +118,9 @@ if __name__ == "__main__":
         plot(sys.argv[2], sys.argv[3])
     else:
         N, out = int(sys.argv[1]), sys.argv[2]
-        res = dict(level=run(N, False, {}), prior=run(N, True, {}),
-                   prior_abs_bias=run(N, True, dict(abs_bias=True)))
+        res = dict(level=run(N, False, {}),
+                   prior_old=run(N, True, {}, dict(ground_follows_patch=False)),
+                   prior=run(N, True, {}), prior_abs_bias=run(N, True, dict(abs_bias=True)))
         for k, v in res.items():
             print(k, {q: v[q] for q in ("anees", "lost", "lost_runs", "pitch_rmse_deg")}, flush=True)
         json.dump(res, open(out, "w"), indent=1)

@@ -32,7 +32,8 @@ class TuneResult(NamedTuple):
         history: list of parameter pytrees, one per iteration (``history[0] = params0``).
         losses: ``(len(history),)`` objective at each recorded iteration (numpy).
         num_steps: optimiser steps taken.
-        converged: whether the optimiser's termination test passed.
+        converged: whether the optimiser's termination test passed, or the loss fell by
+            less than ``ftol`` over the last ``patience`` steps (one of them accepted).
         seconds: wall time of the optimisation (s), compile included.
         value_and_grad: ``params -> (mean loss, its gradient)`` over the batch, the compiled
             function the fit used (:func:`batch_value_and_grad`): for more evaluations
@@ -161,12 +162,12 @@ def _check(params0, data):
 
 
 #: Rejected optimiser steps in a row after which :func:`tune` restarts the quasi-Newton model.
-RESTART_AFTER = 3
+RESTART_AFTER = 6
 
 
 def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
          verbose: bool = True, print_fn: Callable = print, names=None,
-         batch_size="auto") -> TuneResult:
+         batch_size="auto", ftol: float = 1e-6, patience: int = 10) -> TuneResult:
     """Minimise ``mean_b loss(params, data[b])`` from ``params0`` with an optimistix minimiser.
 
     Args:
@@ -179,6 +180,11 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
         verbose: print one line per step (loss, parameters) with ``print_fn``.
         names: labels for the flattened parameters in the progress lines.
         batch_size: how the batch is evaluated (:func:`batch_loss`; default ``"auto"``).
+        ftol, patience: also converged when the loss fell by less than ``ftol`` (relative
+            to ``max(|loss|, 1)``) over the last ``patience`` steps, one of them accepted
+            (as Ceres's function tolerance): at a flat optimum BFGS's own test can wait on
+            steps it keeps rejecting (the vertical EKF's loss (c): the sigmas fixed to 1e-4
+            from step 40, not converged by its test at step 150).
 
     Raises:
         ValueError: non-float or non-finite ``params0``, or data without a common batch axis.
@@ -226,7 +232,7 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
             print_fn(f"tune: step 0 loss {f0:.6g} params {np.array2string(flat(params0), precision=4)}")
         return f0
 
-    done, n, stuck = False, 0, 0
+    done, n, stuck, restarted, moves = False, 0, 0, False, []
     if max_steps < 1:
         losses[0] = first_loss(None, None)
     while n < max_steps:
@@ -241,12 +247,17 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
         f = float(state.f_info.f) if hasattr(state, "f_info") else float(value(y, args))
         # a quasi-Newton model gone indefinite (the Laplace loss is not convex) leaves BFGS
         # rejecting every trial point: after RESTART_AFTER rejections in a row, start its
-        # model again (identity) from the last accepted point
+        # model again (identity) from the last accepted point; once only until a step is
+        # accepted: the restarted model's line search must be left to backtrack (restarting
+        # it every RESTART_AFTER rejections cut each search short, and on a loss whose
+        # curvature is large against 1 no step was ever accepted: the fit stalled, at the
+        # vertical EKF's optimum within 1e-5 of the loss, or at its start)
         moved = any(not np.array_equal(np.asarray(a), np.asarray(b))
                     for a, b in zip(jax.tree.leaves(y), jax.tree.leaves(history[-1])))
         stuck = 0 if moved else stuck + 1
-        if stuck >= RESTART_AFTER and not done:
-            state, stuck = solver.init(fn, y, args, options, f_struct, None, tags), 0
+        restarted = restarted and not moved
+        if stuck >= RESTART_AFTER and not done and not restarted:
+            state, stuck, restarted = solver.init(fn, y, args, options, f_struct, None, tags), 0, True
             if verbose:
                 print_fn(f"tune: step {n}: {RESTART_AFTER} rejected steps in a row, quasi-Newton model restarted")
         history.append(y)
@@ -255,6 +266,13 @@ def tune(loss: Callable, params0, data, *, solver=None, max_steps: int = 100,
             names_txt = "" if names is None else " (" + ", ".join(names) + ")"
             print_fn(f"tune: step {n} loss {f:.8g} params{names_txt} {np.array2string(flat(y), precision=4)}"
                      f" {time.perf_counter() - t0:.1f}s")
+        moves.append(moved)
+        if not done and n > patience and any(moves[-patience:]) \
+                and losses[-1 - patience] - f <= ftol * max(abs(f), 1.0):
+            done = True
+            if verbose:
+                print_fn(f"tune: the loss fell by less than {ftol:g} (relative) over the last "
+                         f"{patience} steps: converged")
         if done:
             break
     return TuneResult(y, history, np.asarray(losses), n, done, time.perf_counter() - t0, vg)

@@ -134,7 +134,8 @@ def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.
                   sigma_suspension: float = 0.5 * DEG, sigma_alpha: float | None = None,
                   sigma_rate: float = 0.2 * DEG, sigma_bias: float = 0.5 * DEG,
                   sigma_d: float = 0.05, sigma_h: float = 0.02, sigma_slope: float = 0.5 * DEG,
-                  patch_sigma: float = 0.002, patch_slope_sigma: float = 0.1 * DEG) -> Prior:
+                  patch_sigma: float = 0.002, patch_slope_sigma: float = 0.1 * DEG,
+                  ground_follows_patch: bool = True) -> Prior:
     """A vehicle at rest: zero pitch, nominal hit distances, level ground, with the sigmas
     given (defaults: a known level start; on rough ground use
     :func:`jaxsam.vertical.roughness_prior_sigmas`, which widens them to cover the terrain).
@@ -145,6 +146,16 @@ def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.
     ``patch_sigma``, ``atan(sqrt(2) patch_sigma / wheel_dist)`` (0.27 deg for 2 mm). (It
     was 0.02 deg, tighter than the patch; the wheel-line rate noise applied at rest hid
     that until it was removed: the curb start's 2 mm texture then lost 2 of 20 runs.)
+
+    With ``ground_follows_patch`` (the default) the ground under each beam continues the
+    start patch's plane: its relative height is ``-d_i tan(alpha)`` and its slope
+    ``-tan(alpha)`` (nose-down wheel line: the ground ahead falls), each plus an independent
+    ``sigma_h`` / ``sigma_slope``, so ``h_i`` and ``s_i`` are correlated with the wheel
+    line as a tilted start makes them. Independent of ``alpha`` instead (``False``: as
+    before, and on rough ground, :func:`jaxsam.vertical.roughness_prior_sigmas`), the level
+    ground ahead is information on the start pitch that the patch has already given: with
+    the start drawn from the prior (``jaxsam vertical --start-tilt prior``) the bias NEES
+    after the rest was 1.3 and the pitch's 1.8 (corridor, 200 runs).
     """
     if sigma_alpha is None:
         sigma_alpha = float(np.arctan(np.sqrt(2.0) * patch_sigma / vehicle.wheel_dist))
@@ -159,11 +170,22 @@ def default_prior(vehicle: Vehicle, *, x_front: float = 0.0, z_front: float = 0.
     cov[M.I_OMEGA_S, M.I_OMEGA_S] = sigma_rate ** 2 + (0.1 * sigma_rate) ** 2
     cov[M.I_OMEGA_R, M.I_OMEGA_S] = cov[M.I_OMEGA_S, M.I_OMEGA_R] = sigma_rate ** 2
     cov[M.I_BIAS, M.I_BIAS] = sigma_bias ** 2
-    for i, d in enumerate(vehicle.nominal_hit_distance()):
+    dist = vehicle.nominal_hit_distance()
+    for i, d in enumerate(dist):
         mean[M.i_d(i)] = d
         cov[M.i_d(i), M.i_d(i)] = sigma_d ** 2 + (sigma_alpha * d) ** 2
         cov[M.i_h(i), M.i_h(i)] = sigma_h ** 2 + (sigma_alpha * d) ** 2
         cov[M.i_s(i), M.i_s(i)] = sigma_slope ** 2
+    if ground_follows_patch:
+        # (h_i, s_i) = -(d_i, 1) alpha + independent (sigma_h, sigma_slope); alpha = theta_r -
+        # theta_s with theta_s independent of alpha, so cov(., theta_r) = cov(., alpha)
+        g, own = np.zeros(n), np.zeros(n)
+        for i, d in enumerate(dist):
+            g[M.i_h(i)], g[M.i_s(i)] = -d, -1.0
+            own[M.i_h(i)], own[M.i_s(i)] = sigma_h ** 2, sigma_slope ** 2
+        gi = np.flatnonzero(g)
+        cov[np.ix_(gi, gi)] = np.diag(own[gi]) + va * np.outer(g[gi], g[gi])
+        cov[gi, M.I_THETA_R] = cov[M.I_THETA_R, gi] = g[gi] * va
     f = lambda v: jnp.asarray(float(v))  # noqa: E731
     return Prior(jnp.asarray(mean), jnp.asarray(cov), f(x_front), f(z_front), f(patch_sigma),
                  f(patch_slope_sigma))

@@ -66,14 +66,15 @@ def roughness_noise(sigma: float, length: float, base: NoiseParams | None = None
 def roughness_prior_sigmas(vehicle: Vehicle, sigma: float, length: float) -> dict:
     """Keyword arguments of :func:`jaxsam.vertical.default_prior` for a start on a Gaussian
     field (module docstring): the wheel-line pitch, the element slope, the start patch's
-    relative height and slope, each at least the level-start defaults."""
+    relative height and slope, each at least the level-start defaults; the ground under the
+    beams independent of the start's wheel line (a rough start's tilt is its own bump)."""
     if sigma <= 0:
         return {}
     b = vehicle.wheel_dist
     rel = sigma * np.sqrt(2.0 * (1.0 - np.exp(-b * b / (2.0 * length * length))))
     return dict(sigma_alpha=float(np.arctan(rel / b)), sigma_slope=float(sigma / length),
                 sigma_h=float(max(0.02, rel)), patch_sigma=float(rel),
-                patch_slope_sigma=float(sigma / length))
+                patch_slope_sigma=float(sigma / length), ground_follows_patch=False)
 
 
 def roughness_config(sigma: float, length: float) -> dict:

@@ -83,7 +83,7 @@ def _override_noise(params, specs):
 
 def _start_tilt_sigma(spec, prior) -> float:
     """``--start-tilt``: ``prior`` (the prior's wheel-line sigma, rad) or a std in degrees."""
-    from ..vertical import _model as M
+    from ..vertical import model as M
     if spec == "prior":
         cov = np.asarray(prior.cov)
         return float(np.sqrt(cov[M.I_THETA_R, M.I_THETA_R] - cov[M.I_THETA_S, M.I_THETA_S]))

@@ -33,7 +33,7 @@ def setup():
     # the prior of the pinned figures' time: level ground ahead, independent of the start pitch
     prior_old = V.default_prior(vehicle, ground_follows_patch=False)
     return dict(vehicle=vehicle, prior=prior, prior_old=prior_old, cfg=cfg, runs=runs, filt=filt,
-                terrain=step)
+                terrain=step, flat=flat, sim=sim)
 
 
 def test_filter_runs_and_is_consistent_on_flat_ground(setup):
@@ -469,7 +469,7 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     xt = SV.truth_states(truth)
     vehicle, prior = setup["vehicle"], setup["prior_old"]
     cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None,
-                       gap_cells=0, own_drift=False)
+                       gap_cells=0, own_drift=False, map_tilt=False)
     out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
                                                  truth=t))(inputs, xt)
     e = np.asarray(out.mean - xt)
@@ -488,7 +488,8 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     seeded flat drive the filter's time-mean NEES/n rises from OLD to NEW (below 1: the
     walks of the states the flat truth does not have) and the pitch error stays within 2%.
     (The crossings of that time: ``gap_cells=0, own_drift=False``, issue 15's seventh pass;
-    the prior of that time: ``ground_follows_patch=False``, the ninth.)"""
+    the prior of that time: ``ground_follows_patch=False``, the ninth; its front-wheel bias
+    coefficient: ``map_tilt=False``, the tenth.)"""
     assert V.FilterConfig().footprint == 4e-5
     params = V.NoiseParams()
     u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
@@ -509,7 +510,8 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     prior = setup["prior_old"]
     res = {}
     for fp in (None, 4e-5):
-        cfg = V.config_for(inputs, vehicle, prior, footprint=fp, gap_cells=0, own_drift=False)
+        cfg = V.config_for(inputs, vehicle, prior, footprint=fp, gap_cells=0, own_drift=False,
+                           map_tilt=False)
         out = jax.jit(lambda i, t: V.vertical_filter(params, i, vehicle, prior, cfg, truth=t))(
             inputs, xt)
         res[fp] = (float(jnp.mean(out.nees)) / xt.shape[1],
@@ -549,3 +551,34 @@ def test_nees_leaves_out_the_states_without_a_truth():
     assert np.isnan(xt[3, [M.i_d(1), M.i_h(1), M.i_s(1)]]).all()
     assert np.isfinite(np.delete(xt, [M.i_d(1), M.i_h(1), M.i_s(1)], axis=1)).all()
     assert np.isfinite(np.delete(xt, 3, axis=0)).all()
+
+
+def test_front_wheel_bias_coefficient_follows_the_map_tilt(setup):
+    """Issue 15, tenth pass (``FilterConfig.map_tilt``): the lasers write the ground with the
+    filter's pitch, so a world tilted by ``phi`` about the start (the same sensor draws) is
+    mapped tilted with the pitch error, and the dead-reckoned front-wheel height error grows
+    with the distance. Its sensitivity to the bias error, by central differences over
+    ``phi = +-0.1 deg`` of the simulated truth, is the reference for the filter's own
+    coefficient ``acc[:, 2]``: 7.57 m/rad after 6.5 m against the filter's 6.08 (the old
+    coefficient, the cells' relative ones differenced, ``map_tilt=False``: 0.03). The
+    coefficient grows as about 0.94 of the distance (the filter's ``-P_rb / P_bb``)."""
+    vehicle, flat, x0 = setup["vehicle"], setup["flat"], DRIVE.x_start
+    d = 0.1 * DEG
+    errs = []
+    for phi in (d, -d):
+        truth, inputs = setup["sim"](jax.random.PRNGKey(3), T.tilted(flat, phi, x0))
+        xt = SV.truth_states(truth)
+        out = setup["filt"](V.NoiseParams(), inputs, xt)
+        errs.append((np.asarray(out.z_front - truth.z_front),
+                     np.asarray(out.mean[:, M.I_BIAS] - xt[:, M.I_BIAS]), np.asarray(out.acc[:, 2]),
+                     np.asarray(out.x_front)))
+    (zp, bp, ap, x), (zm, bm, am, _) = errs
+    k = np.flatnonzero(x > 3.0)          # moving, past the start gap
+    ref = (zp - zm)[k] / (bp - bm)[k]    # the truth's d e_zf / d e_b along the tilt
+    assert np.all(np.abs(bp - bm)[k] > 0.5 * 2 * d)   # the tilt reaches the bias error
+    coef = 0.5 * (ap + am)[k]
+    assert np.all(np.abs(coef / ref - 1.0) < 0.25), (coef / ref).min()
+    # and the coefficient grows with the distance travelled, as the truth's does
+    slope_f = np.polyfit(x[k], coef, 1)[0]
+    slope_t = np.polyfit(x[k], ref, 1)[0]
+    assert 0.85 < slope_f < 1.05 and slope_t > 0.9 and abs(slope_f / slope_t - 1.0) < 0.25

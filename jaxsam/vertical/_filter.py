@@ -273,6 +273,23 @@ class FilterConfig(eqx.Module):
             from ``acc[0]``, as before issue 15's seventh pass, which holds the earlier
             crossings' drift terms again (exponential growth on rough ground, 3e8 m^2 in
             60 s; with the gaps bridged, NaN in some of 200 rough runs).
+        map_tilt: the front wheel inherits the map's tilt. The lasers write the ground with
+            the filter's pitch, whose error is ``beta_th = P_rb / P_bb`` (about -0.9) times the
+            bias error ``e_b``; so the map is tilted by ``-beta_th e_b`` and the front wheel,
+            dead-reckoned over it, gains ``-beta_th e_b dx`` of height error per step. That is
+            the coefficient of the step's height change on the bias (``u.dz_bias``, and
+            ``acc[2]``, which the grid and rear-wheel rows difference against each cell's
+            value at its write). Before issue 15's tenth pass (False) the coefficient was the
+            difference of the two cells' own stored coefficients (``beta_h``, their heights
+            relative to the wheel at the write), which telescopes to the relative part only:
+            ``acc[2]`` stayed at 0.1-0.4 where the truth's regression grows as ``x`` (28 at
+            28 m), and with the start drawn from the prior the absolute pitch was 1.6x
+            overconfident (theta_r NEES 1.59, 11% of 200 corridor runs lost). Summing the
+            cells' whole coefficients instead (their ``acc[2]`` at the write included) follows
+            the truth too, but jumps between cells written by different lasers or after a
+            reacquisition, and those jumps lost level-start runs at kinks; the coefficient
+            of the mode is smooth. The step's mean is unchanged (the cells' ``b_ref``
+            correction, as before).
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -298,6 +315,7 @@ class FilterConfig(eqx.Module):
     footprint: float | None = eqx.field(default=4e-5, static=True)
     gap_cells: int = eqx.field(default=40, static=True)
     own_drift: bool = eqx.field(default=True, static=True)
+    map_tilt: bool = eqx.field(default=True, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -367,6 +385,8 @@ class FilterOutput(NamedTuple):
         mean: ``(T, n)`` filtered states (``jaxsam.vertical.state_names``).
         var: ``(T, n)`` their variances.
         cov: ``(T, n, n)`` full covariances if ``config.keep_covariance`` else ``None``.
+        acc: ``(T, 4)`` the front-wheel height's dead-reckoning accumulators (:class:`Grid`;
+            ``acc[:, 2]`` its coefficient on the bias error, m/rad).
         x_front: ``(T,)`` along-track front-wheel position (odometry, m).
         z_front: ``(T,)`` dead-reckoned absolute front-wheel height (m).
         ground_z: ``(T, n_lasers)`` absolute ground height at each hit (m).
@@ -401,6 +421,7 @@ class FilterOutput(NamedTuple):
     flags: Flags
     grid: Grid
     nees_dof: Array | None = None
+    acc: Array | None = None
 
 
 class FilterState(NamedTuple):
@@ -572,6 +593,12 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     dz_meas = jnp.where(both, f2["z"] - f1["z"], dx * s_f)
     a_inc = jnp.where(both, f2["a"] - f1["a"], dx * bs_f * bref_f)
     b_inc = jnp.where(both, f2["beta_h"] - f1["beta_h"], dx * bs_f)
+    if cfg.map_tilt:
+        # the map's tilt, not the cells' relative coefficients (FilterConfig.map_tilt); the
+        # mean keeps the cells' b_ref correction: dz_front + dz_bias * bias is unchanged
+        b_map = -dx * P[M.I_THETA_R, M.I_BIAS] / P[M.I_BIAS, M.I_BIAS]
+        a_inc = a_inc + (b_map - b_inc) * x[M.I_BIAS]
+        b_inc = b_map
     # Crossing into the next cell, the secant is the difference of two cells written at
     # different times (often by different lasers): their errors differ by both cells' own
     # height errors and by the dead-reckoning drift between the two writes. That difference
@@ -889,7 +916,7 @@ def filter_step(params: NoiseParams, vehicle: Vehicle, cfg: FilterConfig, state:
         last=jnp.where(grid_used, obs.cells, state.last), imu_run=run)
     state = reinitialise(state, d, lost, params, cfg)
     skipped = jnp.zeros_like(gvalid).at[:nl].set(rng_ok & ~gvalid[:nl])
-    out = dict(mean=state.mean, var=jnp.diag(state.cov), x_front=state.x_front,
+    out = dict(mean=state.mean, var=jnp.diag(state.cov), x_front=state.x_front, acc=state.acc,
                z_front=state.z_front, ground_z=state.z_front + state.mean[M.i_h(np.arange(nl))],
                nll=nll, nll_s=nll_s, nis=jnp.where(gvalid, g.nis2 / g.lam, 0.0),
                nees=None if truth is None else _nees(state.mean, state.cov, truth),
@@ -964,7 +991,7 @@ def vertical_filter(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,
                         nll=jnp.sum(out["nll"]), nll_steps=out["nll"],
                         nll_sensors=jnp.sum(out["nll_s"]), nis=out["nis"],
                         nees=out["nees"], flags=flags, grid=_grid.unpack(final.grid),
-                        nees_dof=out["nees_dof"])
+                        nees_dof=out["nees_dof"], acc=out["acc"])
 
 
 def innovation_nll(params: NoiseParams, inputs: FilterInputs, vehicle: Vehicle,

@@ -56,6 +56,9 @@ Choices made where the paper (and MODEL.md) is vague, in one place:
    back, the measurement model includes ``-coef * bias`` and the noise is the residual
    variance (a Schmidt-style "consider" correction). Without it the rear-wheel and grid
    rows feed the filter's own bias error back as information, and it becomes overconfident.
+   The front wheel's dead-reckoned height has such a coefficient too, and it grows with the
+   distance driven: the lasers write the ground with the filter's pitch, so the whole map
+   tilts with the pitch error (``FilterConfig.map_tilt``).
 6. **Rear wheel** (eq. 23): the rear-wheel height predicted from the front one,
    ``z_f + b sin(theta_r - theta_s)``, is compared with the grid height under the rear
    wheel (written earlier by the lasers).

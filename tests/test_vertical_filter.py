@@ -469,7 +469,7 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     xt = SV.truth_states(truth)
     vehicle, prior = setup["vehicle"], setup["prior_old"]
     cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None,
-                       gap_cells=0, own_drift=False, map_tilt=False)
+                       gap_cells=0, own_drift=False, map_tilt=False, alpha_rate_share=1.0)
     out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
                                                  truth=t))(inputs, xt)
     e = np.asarray(out.mean - xt)
@@ -489,7 +489,8 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     walks of the states the flat truth does not have) and the pitch error stays within 2%.
     (The crossings of that time: ``gap_cells=0, own_drift=False``, issue 15's seventh pass;
     the prior of that time: ``ground_follows_patch=False``, the ninth; its front-wheel bias
-    coefficient: ``map_tilt=False``, the tenth.)"""
+    coefficient and wheel-line rate error: ``map_tilt=False, alpha_rate_share=1.0``, the
+    tenth.)"""
     assert V.FilterConfig().footprint == 4e-5
     params = V.NoiseParams()
     u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
@@ -511,7 +512,7 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     res = {}
     for fp in (None, 4e-5):
         cfg = V.config_for(inputs, vehicle, prior, footprint=fp, gap_cells=0, own_drift=False,
-                           map_tilt=False)
+                           map_tilt=False, alpha_rate_share=1.0)
         out = jax.jit(lambda i, t: V.vertical_filter(params, i, vehicle, prior, cfg, truth=t))(
             inputs, xt)
         res[fp] = (float(jnp.mean(out.nees)) / xt.shape[1],

@@ -80,7 +80,7 @@ def test_process_jacobians_match_finite_differences(vehicle):
     x = _state(vehicle)
     u = M.StepInput(dt=jnp.asarray(0.05), dx=jnp.asarray(0.025), dz_front=jnp.asarray(0.0007),
                     alpha_rate=jnp.asarray(0.01), dz_bias=jnp.asarray(0.01),
-                    alpha_rate_bias=jnp.asarray(-0.2))
+                    alpha_rate_bias=jnp.asarray(-0.2), rate_share=jnp.asarray(0.6))
     w0 = jnp.zeros(M.process_noise_size(vehicle.n_lasers))
     fx = lambda xx: M.predict_state(vehicle, xx, u, w0)[0]  # noqa: E731
     fw = lambda ww: M.predict_state(vehicle, x, u, ww)[0]  # noqa: E731
@@ -90,6 +90,24 @@ def test_process_jacobians_match_finite_differences(vehicle):
     x2, ok = M.predict_state(vehicle, x, u, w0)
     assert bool(jnp.all(ok))
     np.testing.assert_allclose(np.asarray(M.measure(vehicle, x2))[1:4:2], 0.0, atol=1e-12)
+
+
+def test_wheel_line_rate_error_moves_the_angle_by_all_and_the_rate_by_its_share(vehicle):
+    """``StepInput.rate_share`` (``FilterConfig.alpha_rate_share``): the wheel-line rate
+    error ``w[1]`` moves ``omega_s`` by ``-share`` and ``theta_s`` by ``-dt`` (all of it),
+    the body states not at all; share 1 is the plain rate noise (``theta_s`` by
+    ``-dt``, ``omega_s`` by ``-1``)."""
+    x = _state(vehicle)
+    w0 = jnp.zeros(M.process_noise_size(vehicle.n_lasers))
+    for share in (1.0, 0.6):
+        u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.01, rate_share=share)
+        J = jax.jacfwd(lambda ww: M.predict_state(vehicle, x, u, ww)[0])(w0)[:, 1]
+        np.testing.assert_allclose(np.asarray(J)[[M.I_THETA_R, M.I_OMEGA_R, M.I_BIAS]], 0.0,
+                                   atol=1e-15)
+        assert float(J[M.I_OMEGA_S]) == pytest.approx(-share, rel=1e-12)
+        assert float(J[M.I_THETA_S]) == pytest.approx(-0.05, rel=1e-12)
+    with pytest.raises(ValueError, match="alpha_rate_share"):
+        V.FilterConfig(alpha_rate_share=0.0)
 
 
 def test_eq17_mount_matches_the_simulators_rigid_body(vehicle):

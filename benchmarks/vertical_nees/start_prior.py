@@ -1,16 +1,14 @@
-"""Ninth pass: the corridor with its start drawn from the filter's prior (issue 15).
+"""Ninth and tenth passes: the corridor with its start drawn from the filter's prior (issue 15).
 
-    git apply benchmarks/vertical_nees/abs_bias.patch      # FilterOutput.acc, FilterConfig.abs_bias
     PYTHONPATH=$PWD python benchmarks/vertical_nees/start_prior.py RUNS OUT.json
     python benchmarks/vertical_nees/start_prior.py --plot OUT.json corridor_start_prior.png
-    git apply -R benchmarks/vertical_nees/abs_bias.patch
 
 The drives are those of ``jaxsam vertical --scenario corridor --runs RUNS [--start-tilt
-prior]`` (same keys, same per-run tilt). For the level start and the prior-drawn one
-(library defaults), the prior-drawn one with the prior of before (level ground ahead,
-``ground_follows_patch=False``) and with the abs-bias experiment, it records each state's
-NEES, theta_r's NEES over time, and the regression on the bias error of the front-wheel
-height error (truth, across runs) against the filter's own coefficient (acc[2]).
+prior]`` (same keys, same per-run tilt). For the level start (library defaults) and the
+prior-drawn one with the ninth pass's filter (``map_tilt=False, alpha_rate_share=1.0``), with
+the map tilt only, and with the library defaults, it records each state's NEES, theta_r's
+NEES over time, and the regression on the bias error of the front-wheel height error (truth,
+across runs) against the filter's own coefficient (acc[2]).
 """
 import json
 import sys
@@ -79,14 +77,14 @@ def plot(src, png):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     d = json.load(open(src))
-    lev, old, pri, fix = d["level"], d["prior_old"], d["prior"], d["prior_abs_bias"]
+    lev, old, mt, pri = d["level"], d["prior_ninth"], d["prior_map_tilt"], d["prior"]
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
     names = list(lev["nees_by_state"])
     w = 0.2
     for j, (r, lab) in enumerate([(lev, "level start (the scenario as built)"),
-                                  (old, "prior start, level ground ahead (before)"),
-                                  (pri, "prior start (library default)"),
-                                  (fix, "prior start, abs-bias experiment")]):
+                                  (old, "prior start, ninth pass's filter"),
+                                  (mt, "prior start, + map tilt"),
+                                  (pri, "prior start, + rate share (library)")]):
         ax[0].bar(np.arange(len(names)) + (j - 1.5) * w, [r["nees_by_state"][n] for n in names], w,
                   label=f"{lab}: ANEES {r['anees']:.3f}, lost {r['lost']:.3f}")
     ax[0].axhline(1.0, color="k", lw=0.8)
@@ -94,15 +92,15 @@ def plot(src, png):
     ax[0].set_ylabel("mean e^2 / P over runs and steps")
     ax[0].set_title(f"(a) NEES by state, corridor, {lev['runs']} runs")
     ax[0].legend(fontsize=7)
-    for r, lab, c in [(pri, "library default", "C2"), (fix, "abs-bias experiment", "C3")]:
+    for r, lab, c in [(old, "ninth pass", "C1"), (pri, "library (map tilt)", "C3")]:
         ax[1].plot(r["x"], r["dzf_db_filter"], color=c, label=f"filter's own coefficient acc[2], {lab}")
     ax[1].plot(pri["x"], pri["dzf_db_truth"], "k--", label="truth: regression across runs")
     ax[1].set_xlabel("front-wheel x (m)")
     ax[1].set_ylabel("d(front-wheel height error) / d(bias error)  (m/rad)")
     ax[1].set_title("(b) the map tilts with the pitch error")
     ax[1].legend(fontsize=7)
-    for r, lab, c in [(lev, "level start", "C0"), (old, "prior start, before", "C1"),
-                      (pri, "prior start", "C2"), (fix, "prior start, abs-bias", "C3")]:
+    for r, lab, c in [(lev, "level start", "C0"), (old, "prior start, ninth pass", "C1"),
+                      (mt, "prior start, + map tilt", "C2"), (pri, "prior start, library", "C3")]:
         ax[2].plot(r["t"], r["nees_theta_r"], color=c, label=lab)
     ax[2].axhline(1.0, color="k", lw=0.8)
     ax[2].set_xlabel("t (s)")
@@ -119,8 +117,9 @@ if __name__ == "__main__":
     else:
         N, out = int(sys.argv[1]), sys.argv[2]
         res = dict(level=run(N, False, {}),
-                   prior_old=run(N, True, {}, dict(ground_follows_patch=False)),
-                   prior=run(N, True, {}), prior_abs_bias=run(N, True, dict(abs_bias=True)))
+                   prior_ninth=run(N, True, dict(map_tilt=False, alpha_rate_share=1.0)),
+                   prior_map_tilt=run(N, True, dict(alpha_rate_share=1.0)),
+                   prior=run(N, True, {}))
         for k, v in res.items():
             print(k, {q: v[q] for q in ("anees", "lost", "lost_runs", "pitch_rmse_deg")}, flush=True)
         json.dump(res, open(out, "w"), indent=1)

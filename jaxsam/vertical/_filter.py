@@ -290,6 +290,16 @@ class FilterConfig(eqx.Module):
             reacquisition, and those jumps lost level-start runs at kinks; the coefficient
             of the mode is smooth. The step's mean is unchanged (the cells' ``b_ref``
             correction, as before).
+        alpha_rate_share: the share of the wheel-line rate's error (``NoiseParams.alpha_rate``
+            and the grid slopes' variance under the wheels) that the suspension rate
+            ``omega_s`` takes; the suspension angle ``theta_s`` integrates all of it. The error
+            is that of the grid slopes the wheels roll over, which persists over metres of
+            cells, so the angle it integrates to walks further than a white rate error of
+            the same size would take it, while one step's rate error is smaller. With all of
+            it on the rate (1.0, before issue 15's tenth pass) ``omega_s`` was
+            underconfident, NEES 0.40 on the corridor (200 runs, start from the prior), with
+            ``theta_s`` at 1.07; 0.6, a calibration on that corridor, gives 0.95 and 1.00
+            (0.5: 1.30 / 0.98; 0.3: 3.06 / 0.95), pitch and ground unchanged.
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -316,6 +326,7 @@ class FilterConfig(eqx.Module):
     gap_cells: int = eqx.field(default=40, static=True)
     own_drift: bool = eqx.field(default=True, static=True)
     map_tilt: bool = eqx.field(default=True, static=True)
+    alpha_rate_share: float = eqx.field(default=0.6, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):
@@ -325,6 +336,9 @@ class FilterConfig(eqx.Module):
             raise ValueError(f"FilterConfig.gate_prob must be in (0.5, 1), got {self.gate_prob}")
         if not self.gate_softness > 0:
             raise ValueError(f"FilterConfig.gate_softness must be > 0, got {self.gate_softness}")
+        if not 0.0 < self.alpha_rate_share <= 1.0:
+            raise ValueError(f"FilterConfig.alpha_rate_share must be in (0, 1], got "
+                             f"{self.alpha_rate_share}")
 
     @property
     def gates(self) -> tuple[float, float]:
@@ -640,7 +654,8 @@ def predict(state: FilterState, d: StepData, params: NoiseParams, vehicle: Vehic
     dz_var = own_var + jnp.where(both, drift, 0.0)
     scale = dx / (b * cos_a * dt)
     u = StepInput(dt=dt, dx=dx, dz_front=dz_meas - a_inc, alpha_rate=scale * (sc_r - sc_f),
-                  dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f))
+                  dz_bias=b_inc, alpha_rate_bias=scale * (bs_r - bs_f),
+                  rate_share=cfg.alpha_rate_share)
     alpha_var = scale * scale * (vs_r + vs_f)
 
     def f(xw):

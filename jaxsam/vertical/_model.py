@@ -287,6 +287,7 @@ class StepInput(NamedTuple):
     alpha_rate: Array  # wheel-line pitch rate (rad/s), from the grid slopes under the wheels
     dz_bias: Array = 0.0          # d dz_front / d bias (m/rad): grid slopes' bias regression
     alpha_rate_bias: Array = 0.0  # d alpha_rate / d bias (1/s)
+    rate_share: Array = 1.0       # share of the alpha_rate error the suspension rate sees
 
 
 N_NOISE_ROBOT = 4  # body, alpha_rate, dz_front, bias
@@ -312,8 +313,10 @@ def predict_state(vehicle: Vehicle, x: Array, u: StepInput, w: Array,
     th_r, om_r, th_s, om_s, bias = (x[j] for j in range(N_ROBOT))
     om_r2 = om_r + u.dt * (-k * th_s - c * om_s) + w[0]
     th_r2 = th_r + u.dt * om_r2
-    om_s2 = om_r2 - (u.alpha_rate + u.alpha_rate_bias * bias + w[1])
-    th_s2 = th_s + u.dt * om_s2
+    # the wheel-line rate error w[1] moves the suspension angle by all of it, its rate by
+    # the share rate_share (FilterConfig.alpha_rate_share)
+    om_s2 = om_r2 - (u.alpha_rate + u.alpha_rate_bias * bias + u.rate_share * w[1])
+    th_s2 = th_s + u.dt * (om_s2 - (1.0 - u.rate_share) * w[1])
     bias2 = bias + w[3]
     dz = u.dz_front + u.dz_bias * bias + w[2]
     out = [th_r2, om_r2, th_s2, om_s2, bias2]

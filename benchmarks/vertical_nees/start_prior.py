@@ -16,14 +16,15 @@ import sys
 import numpy as np
 
 
-def run(N, tilt_prior, cfgkw, priorkw=None):
+def filtered(N, tilt_prior, cfgkw, priorkw=None):
+    """The CLI's corridor drives (``--start-tilt prior`` if ``tilt_prior``) and the filter's
+    output on them with ``FilterConfig(keep_covariance=True, **cfgkw)``: ``(est, truth, xt,
+    drive, tilt sigma)``."""
     import jax
-    import jax.numpy as jnp
     import jaxsam  # noqa: F401
     from jaxsam import vertical as V
     from jaxsam.simulation import vertical as SV
     from jaxsam.simulation.terrain import tilted
-    from jaxsam.vertical import _model as M
     key = jax.random.PRNGKey(0)
     k_ter, k_runs = jax.random.split(key)
     terrain, y = SV.scenario_terrain("corridor", k_ter)
@@ -48,6 +49,13 @@ def run(N, tilt_prior, cfgkw, priorkw=None):
     params = V.NoiseParams()
     est = jax.jit(jax.vmap(lambda i, tr, pr: V.vertical_filter(params, i, vehicle, pr, cfg, truth=tr)))(
         inputs, xt, priors)
+    return est, truth, xt, drive, sig
+
+
+def run(N, tilt_prior, cfgkw, priorkw=None):
+    from jaxsam import vertical as V
+    from jaxsam.vertical import _model as M
+    est, truth, xt, drive, sig = filtered(N, tilt_prior, cfgkw, priorkw)
     e = np.asarray(est.mean - xt)
     var = np.asarray(est.var)
     C = np.asarray(est.cov)

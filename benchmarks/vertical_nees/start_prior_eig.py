@@ -14,35 +14,12 @@ import numpy as np
 
 
 def main(N, cfgkw):
-    import jax
+    sys.path.insert(0, "benchmarks/vertical_nees")
+    from start_prior import filtered
     from jaxsam import vertical as V
-    from jaxsam.simulation import vertical as SV
-    from jaxsam.simulation.terrain import tilted
-    key = jax.random.PRNGKey(0)
-    k_ter, k_runs = jax.random.split(key)
-    terrain, y = SV.scenario_terrain("corridor", k_ter)
-    vehicle = V.Vehicle()
-    drive = SV.DriveConfig(duration=60.0, y=y)
-    prior = V.default_prior(vehicle, x_front=drive.x_start)
-    cov = np.asarray(prior.cov)
-    sig = float(np.sqrt(cov[0, 0] - cov[2, 2]))
-    keys = jax.random.split(k_runs, N)
-    tilts = sig * jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 7), ()))(keys)
-
-    def sim_one(k, t):
-        ter = tilted(terrain, t, drive.x_start)
-        tr, inp = SV.simulate_drive(k, ter, vehicle, drive)
-        return tr, inp, SV.ground_height_along(ter, drive.x_start, y)
-
-    truth, inputs, z0 = jax.jit(jax.vmap(sim_one))(keys, tilts)
-    cfg = V.config_for(jax.tree.map(lambda a: a[0], inputs), vehicle, prior, keep_covariance=True,
-                       **cfgkw)
-    xt = jax.vmap(SV.truth_states)(truth)
-    priors = jax.vmap(lambda z: prior._replace(z_front=z))(z0)
-    est = jax.jit(jax.vmap(lambda i, tr, pr: V.vertical_filter(V.NoiseParams(), i, vehicle, pr, cfg,
-                                                               truth=tr)))(inputs, xt, priors)
+    est, _, xt, _, _ = filtered(N, True, cfgkw)
     e, C = np.asarray(est.mean - xt), np.asarray(est.cov)
-    names = V.state_names(vehicle.n_lasers)
+    names = V.state_names(2)
     n = e.shape[-1]
     out, load = [], []
     for k in range(100, e.shape[1], 10):

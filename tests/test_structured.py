@@ -1,5 +1,6 @@
 """The structured (chain + border) linear solve reproduces the dense Cholesky path."""
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,7 +22,8 @@ DENSE = DenseCholesky()
 def csam():
     sc = Scenario(num_steps=24)
     layout = make_layout(sc)
-    cps = [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(3)]
+    sim = jax.jit(lambda key: simulate(key, sc, layout))
+    cps = [joint_problem(sc, layout, sim(jax.random.PRNGKey(k))) for k in range(3)]
     return sc, layout, cps, ChainSchur(cps[0].problem)
 
 
@@ -52,31 +54,41 @@ def test_structure_is_chain_plus_border(csam):
     np.testing.assert_array_equal(allc, np.arange(p.num_variables))
 
 
+@eqx.filter_jit
+def _steps(ls, p, v, damping):
+    """Dense and structured steps, gradients and diagonals: one compile for every damping."""
+    lin = linearize(p, v)
+    sd, ss = DENSE.build(p, lin), ls.build(p, lin)
+    return DENSE.solve(p, sd, damping), ls.solve(p, ss, damping), sd, ss
+
+
 @pytest.mark.parametrize("damping", [0.0, 1e-3, 10.0])
 def test_step_matches_dense(csam, damping):
     _, _, cps, ls = csam
     p, v = cps[0].problem, cps[0].init
-    lin = linearize(p, v)
-    sd, ss = DENSE.build(p, lin), ls.build(p, lin)
-    a, b = DENSE.solve(p, sd, damping), ls.solve(p, ss, damping)
+    a, b, sd, ss = _steps(ls, p, v, jnp.asarray(damping))
     np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-10 * float(jnp.max(jnp.abs(a))))
     # the gradient and diagonal agree with the dense normal equations
     np.testing.assert_allclose(ss.g, sd.g, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(ss.diag, jnp.diag(sd.H), rtol=1e-10, atol=1e-10)
 
 
+@eqx.filter_jit
+def _rhs_and_columns(ls, p, v, rhs, cols):
+    lin = linearize(p, v)
+    sd, ss = DENSE.build(p, lin), ls.build(p, lin)
+    return (DENSE.solve_rhs(p, sd, rhs), ls.solve_rhs(p, ss, rhs),
+            DENSE.covariance_columns(p, sd, cols), ls.covariance_columns(p, ss, cols))
+
+
 def test_solve_rhs_and_covariance_columns_match_dense(csam):
     _, _, cps, ls = csam
     p, v = cps[1].problem, cps[1].init
-    lin = linearize(p, v)
-    sd, ss = DENSE.build(p, lin), ls.build(p, lin)
     rhs = jax.random.normal(jax.random.PRNGKey(3), (p.num_variables,))
-    a = DENSE.solve_rhs(p, sd, rhs)
-    np.testing.assert_allclose(ls.solve_rhs(p, ss, rhs), a, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(a))))
     cols = jnp.array([0, 3, 4, 5, 3 * (p.num_poses - 1) + 2, p.num_variables - 2, p.num_variables - 1])
-    Cd = DENSE.covariance_columns(p, sd, cols)
-    np.testing.assert_allclose(ls.covariance_columns(p, ss, cols), Cd, rtol=1e-9,
-                               atol=1e-12 * float(jnp.max(jnp.abs(Cd))))
+    a, b, Cd, Cs = _rhs_and_columns(ls, p, v, rhs, cols)
+    np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(a))))
+    np.testing.assert_allclose(Cs, Cd, rtol=1e-9, atol=1e-12 * float(jnp.max(jnp.abs(Cd))))
 
 
 def test_solution_cost_and_marginals_match_dense(csam):
@@ -123,15 +135,15 @@ def test_loop_closure_pose_graph_matches_dense():
 def test_gradient_through_structured_solve_matches_dense(csam):
     _, _, cps, ls = csam
     p, v = cps[2].problem, cps[2].init
-    lin = linearize(p, v)
+    lin = eqx.filter_jit(linearize)(p, v)
     rhs = jax.random.normal(jax.random.PRNGKey(5), (p.num_variables,))
 
     def f(solver, scale):
         lin2 = lin._replace(jacobians=tuple(tuple(scale * J for J in Js) for Js in lin.jacobians))
         return jnp.sum(solver.solve_rhs(p, solver.build(p, lin2), rhs) ** 2)
 
-    gd = jax.grad(lambda s: f(DENSE, s))(1.3)
-    gs = jax.grad(lambda s: f(ls, s))(1.3)
+    gd = jax.jit(jax.grad(lambda s: f(DENSE, s)))(1.3)
+    gs = jax.jit(jax.grad(lambda s: f(ls, s)))(1.3)
     np.testing.assert_allclose(gs, gd, rtol=1e-8)
 
 

@@ -141,14 +141,21 @@ def test_sam_incremental_step_is_exact_gauss_newton(tiny_huang_sam, monkeypatch)
     v = Values(jnp.asarray(lin), jnp.asarray(pts))
     problem, _ = sam_problem(L, trial, init=v)
     dc = DenseCholesky()
-    for t in (5, 13, K - 2):
+
+    @eqx.filter_jit
+    def gauss_newton_at(problem, v, t):
+        """The dense GN step and marginals of the problem up to epoch ``t`` (traced: one
+        compile for every t; inside jit: no singular check, landmarks not yet seen have no
+        information)."""
         p = mask_to_epoch(problem, L, t)
-        system = dc.build(p, linearize(p, v))
-        delta = np.asarray(dc.solve(p, system, 0.0))
+        delta = dc.solve(p, dc.build(p, linearize(p, v)), 0.0)
+        return (delta,) + marginal_covariances(p, v, t[None], jnp.arange(M), dc)
+
+    for t in (5, 13, K - 2):
+        delta, pc, lc = gauss_newton_at(problem, v, jnp.asarray(t))
+        delta = np.asarray(delta)
         x_t = lin[t] + delta[3 * t:3 * t + 3]
         x_t[2] = (x_t[2] + np.pi) % (2 * np.pi) - np.pi
-        # inside jit: no singular check (landmarks not yet seen have no information)
-        pc, lc = eqx.filter_jit(lambda p, v: marginal_covariances(p, v, jnp.array([t]), jnp.arange(M), dc))(p, v)
         np.testing.assert_allclose(r.pose[t - 1], x_t, atol=1e-9)
         np.testing.assert_allclose(r.pose_cov[t - 1], pc[0], rtol=1e-7, atol=1e-13)
         seen = L.first_seen <= t

@@ -104,11 +104,11 @@ def test_user_factor_matches_scipy(problem, reference, ls):
 def test_default_solver_and_logdet_agree(problem, reference):
     sol = solve(problem, INIT)
     np.testing.assert_allclose(float(sol.cost), reference[1], rtol=1e-8)
-    lin = hz.linear.linearize(problem, sol.values)
-    H = np.asarray(DenseCholesky().build(problem, lin).H)
+    lin = jax.jit(hz.linear.linearize)(problem, sol.values)
+    H = np.asarray(jax.jit(DenseCholesky().build)(problem, lin).H)
     want = np.linalg.slogdet(H)[1]
     for ls in (DenseCholesky(), ChainSchur(problem), BlockJacobiPCG()):
-        got = float(ls.logdet(problem, ls.build(problem, lin)))
+        got = float(jax.jit(lambda lin: ls.logdet(problem, ls.build(problem, lin)))(lin))
         np.testing.assert_allclose(got, want, rtol=1e-10)
 
 
@@ -209,8 +209,8 @@ def ring_solution():
 
 def test_marginals_body_and_world_frames(ring_solution):
     p, sol = ring_solution
-    lin = hz.linear.linearize(p, sol.values)
-    H = np.asarray(DenseCholesky().build(p, lin).H)
+    lin = jax.jit(hz.linear.linearize)(p, sol.values)
+    H = np.asarray(jax.jit(DenseCholesky().build)(p, lin).H)
     C = np.linalg.inv(H)
     ids = np.array([3, 7, 11])
     world, pts = hz.marginal_covariances(p, sol.values, ids, [1])
@@ -250,7 +250,7 @@ def _loss(gps_z, sigma):
 
 def test_grad_through_solve_matches_finite_differences():
     gz = jnp.asarray(GPS_Z)
-    g_z, g_s = jax.grad(_loss, argnums=(0, 1))(gz, jnp.asarray(0.2))
+    g_z, g_s = jax.jit(jax.grad(_loss, argnums=(0, 1)))(gz, jnp.asarray(0.2))
     f = jax.jit(_loss)
     h = 1e-5
     fd_s = (f(gz, 0.2 + h) - f(gz, 0.2 - h)) / (2 * h)

@@ -50,12 +50,14 @@ def csam_trials(num_steps=24, trials=3):
 
     sc = Scenario(num_steps=num_steps)
     layout = make_layout(sc)
-    return sc, layout, [joint_problem(sc, layout, simulate(jax.random.PRNGKey(k), sc, layout)) for k in range(trials)]
+    sim = jax.jit(lambda key: simulate(key, sc, layout))
+    return sc, layout, [joint_problem(sc, layout, sim(jax.random.PRNGKey(k))) for k in range(trials)]
 
 
 def vmap_steps(ls, cps, damping=1e-3):
     """Steps of ``ls`` on the stacked problems of ``cps`` in one ``vmap``, and the same steps
     by dense Cholesky one problem at a time: ``(batched, [dense])``."""
+    import equinox as eqx
     import jax
 
     from jaxsam.horizontal.linear import DenseCholesky, linearize
@@ -70,4 +72,5 @@ def vmap_steps(ls, cps, damping=1e-3):
 
     steps = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(problem_batch_axes(stacked), 0, 0)))(
         stacked, poses, points)
-    return steps, [one(DenseCholesky(), c.problem, c.init.poses, c.init.points) for c in cps]
+    dense = eqx.filter_jit(lambda p, q, l: one(DenseCholesky(), p, q, l))   # one compile for all
+    return steps, [dense(c.problem, c.init.poses, c.init.points) for c in cps]

@@ -57,7 +57,7 @@ def test_step_solve_logdet_covariance_match_dense(which, csam, loop):
         _close(a, b)
     fixed = np.asarray(p.free_mask()) == 0
     assert np.all(np.asarray(got[0])[:, fixed] == 0.0)
-    C = ls.covariance_blocks(p, _system(ls, p, v), blocks)
+    C = eqx.filter_jit(lambda ls: ls.covariance_blocks(p, _system(ls, p, v), blocks))(ls)
     _close(C, np.asarray(got[4]).reshape(p.num_variables, *blocks.shape)[np.asarray(blocks),
                                                                           np.arange(2)[:, None], :])
     assert ls.nnz < p.num_variables * (p.num_variables + 1) // 2
@@ -90,7 +90,7 @@ def test_grad_through_steps_matches_dense_and_logdet_grad_is_refused(csam):
         assert float(jnp.max(jnp.abs(b))) > 0
         _close(a, b, 1e-9)
     with pytest.raises(NotImplementedError, match="logdet is not differentiable"):
-        jax.grad(lambda S: ls.logdet(p, _system(ls, _with_group(p, gi, sqrt_info=S), v)))(S0)
+        jax.jit(jax.grad(lambda S: ls.logdet(p, _system(ls, _with_group(p, gi, sqrt_info=S), v))))(S0)
 
 
 def test_lm_solve_and_implicit_gradient_match_dense(loop):
@@ -108,7 +108,7 @@ def test_lm_solve_and_implicit_gradient_match_dense(loop):
 
 def test_singular_system_gives_nan_not_an_exception(loop):
     p, v, ls = loop
-    s = _system(ls, p, v)
+    s = eqx.filter_jit(_system)(ls, p, v)
     bad = s._replace(buf=s.buf.at[ls.diag_index[5]].set(-1.0))
     assert np.all(np.isnan(np.asarray(jax.jit(lambda b: ls.solve_rhs(p, b, s.g))(bad))))
 
@@ -148,7 +148,7 @@ def test_auto_picks_cholmod_only_when_asked():
     assert isinstance(choose_linear_solver(small, cholmod=True), DenseCholesky)
     assert isinstance(linear_solver_by_name("cholmod", big), CholmodCholesky)
     with pytest.raises(ValueError, match="CholmodCholesky: built for"):
-        linear_solver_by_name("cholmod", small).build(big, linearize(big, bv))
+        linear_solver_by_name("cholmod", small).build(big, eqx.filter_jit(linearize)(big, bv))
 
 
 def test_traced_program_is_cached_and_round_trips(loop, tmp_path, monkeypatch):
@@ -194,6 +194,7 @@ def test_many_patterns_in_one_process_stay_correct():
     t = np.linspace(0, 4 * np.pi, N)
     truth = np.stack([4 * np.cos(t), 4 * np.sin(t), t + np.pi / 2], 1)
     go = eqx.filter_jit(lambda ls, p, v: ls.solve(p, _system(ls, p, v), 1e-3))
+    dense = eqx.filter_jit(lambda p, v: DENSE.solve(p, DENSE.build(p, linearize(p, v)), 1e-3))
     seeds = list(range(18)) + [0]
     sizes = set()
     for seed in seeds:
@@ -203,5 +204,5 @@ def test_many_patterns_in_one_process_stay_correct():
                           np.concatenate([np.arange(1, N), ci + 10]), rng)
         ls = CholmodCholesky(p, bucket=True)
         sizes.add(ls.nnz)
-        _close(go(ls, p, v), DENSE.solve(p, DENSE.build(p, linearize(p, v)), 1e-3))
+        _close(go(ls, p, v), dense(p, v))
     assert len(sizes) == 1

@@ -127,8 +127,9 @@ def test_vmap_over_stacked_batch_matches_dense(csam):
 
     axes = problem_batch_axes(stacked)
     steps, lds = jax.jit(jax.vmap(lambda p, q, l: one(ls, p, q, l), in_axes=(axes, 0, 0)))(stacked, poses, points)
+    dense = eqx.filter_jit(lambda p, q, l: one(DENSE, p, q, l))   # one compile for the three
     for k, c in enumerate(cps):
-        d, ldd = one(DENSE, c.problem, c.init.poses, c.init.points)
+        d, ldd = dense(c.problem, c.init.poses, c.init.points)
         _close(steps[k], d)
         assert abs(float(lds[k]) - float(ldd)) <= 1e-10 * abs(float(ldd))
 
@@ -223,8 +224,12 @@ def test_unrolled_schedule_matches_scan_and_dense(loop):
         s = ls.build(p, linearize(p, v))
         return ls.solve(p, s, 1e-3), ls.logdet(p, s)
 
-    dense = DENSE.build(p, linearize(p, v))
-    ref = DENSE.solve(p, dense, 1e-3), logdet_spd(dense.H)
+    @jax.jit
+    def dense_ref(v):
+        dense = DENSE.build(p, linearize(p, v))
+        return DENSE.solve(p, dense, 1e-3), logdet_spd(dense.H)
+
+    ref = dense_ref(v)
     for ls in (unrolled, scan):
         step, ld = go(ls)
         _close(step, ref[0])
@@ -234,11 +239,11 @@ def test_unrolled_schedule_matches_scan_and_dense(loop):
     def logdet_of(ls, vals):
         return ls.logdet(p, ls.build(p, linearize(p, vals)))
     g_scan = eqx.filter_jit(jax.grad(lambda x: logdet_of(scan, x)))(v)
-    g_ref = jax.grad(lambda x: logdet_spd(DENSE.build(p, linearize(p, x)).H))(v)
+    g_ref = jax.jit(jax.grad(lambda x: logdet_spd(DENSE.build(p, linearize(p, x)).H)))(v)
     jax.tree.map(lambda a, b: _close(a, b, 1e-8) if np.size(b) else None, g_scan, g_ref)
     v2 = jax.tree.map(lambda x: jnp.stack([x, x * 1.01]), v)
     lds = eqx.filter_jit(jax.vmap(lambda x: logdet_of(scan, x)))(v2)
-    ld2 = logdet_spd(DENSE.build(p, linearize(p, jax.tree.map(lambda x: x[1], v2))).H)
+    ld2 = dense_ref(jax.tree.map(lambda x: x[1], v2))[1]
     assert abs(float(lds[1]) - float(ld2)) <= 1e-10 * abs(float(ld2))
     with pytest.raises(ValueError, match="schedule"):
         SparseCholesky(p, schedule="loop")

@@ -1,6 +1,7 @@
 """Shape bucketing (jaxsam.horizontal.bucket): padded problems solve to the same optimum and
 problems of similar size get identical compiled signatures."""
 
+import equinox as eqx
 import jax
 import numpy as np
 import pytest
@@ -34,7 +35,8 @@ def test_padded_problem_has_the_same_cost_dof_and_optimum(graphs):
     pp, pv = pad_problem(p, v)
     assert pp.num_poses == bucket_size(p.num_poses) > p.num_poses
     assert [g.size for g in pp.groups] == [bucket_size(g.size) for g in p.groups]
-    assert abs(float(cost(pp, pv)) - float(cost(p, v))) <= 1e-12 * float(cost(p, v))
+    jcost = eqx.filter_jit(cost)          # compiled once per problem, not run op by op
+    assert abs(float(jcost(pp, pv)) - float(jcost(p, v))) <= 1e-12 * float(jcost(p, v))
     assert int(dof(pp)) == int(dof(p))
     lm = LevenbergMarquardt(rtol=1e-14, atol=1e-14, linear_solver=DenseCholesky())
     s0, s1 = solve(p, v, lm), solve(pp, pv, lm)

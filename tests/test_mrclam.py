@@ -10,6 +10,7 @@ import json
 import os
 from pathlib import Path
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -284,8 +285,8 @@ def test_team_csam_recovers_truth_without_noise(synth_meas):
     anchors = np.stack([E._between(ref, k[0]) for k in kf_true])
     tp_true = team_problem(meas, NOISE, poses_local=local, anchors0=anchors)
     np.testing.assert_allclose(tp_true.init.poses[:int(meas.num_poses[0])], local[0], atol=1e-12)
-    assert float(jnp.sum(jnp.stack([jnp.sum(g.whitened(tp_true.init) ** 2)
-                                    for g in tp_true.problem.groups]))) < 1e-6  # file rounding
+    chi2 = eqx.filter_jit(lambda prob, v: jnp.sum(jnp.stack([jnp.sum(g.whitened(v) ** 2) for g in prob.groups])))
+    assert float(chi2(tp_true.problem, tp_true.init)) < 1e-6  # file rounding
     sol, _, _ = E.solve_timed(tp.problem, tp.init, E.lm_solver("dense"))  # shared with the run below
     assert float(sol.cost) < 1e-8 * float(sol.initial_cost) + 1e-8
     world = E.world_poses(tp, sol)

@@ -464,14 +464,15 @@ def test_vertical_nees_and_sensor_nll_unchanged_by_the_cholesky_rewrite(setup):
     faster (200 runs x 15 s: 1.85 s -> 1.03 s) without changing a number. (With the
     footprint of that time, ``NoiseParams.pseudo`` a step: ``FilterConfig(footprint=None)``,
     and the crossings of that time: ``gap_cells=0, own_drift=False``, and its prior:
-    ``ground_follows_patch=False``.)"""
+    ``ground_follows_patch=False``; and its slope walk: ``NoiseParams(slope=0.1)``, issue 15's
+    eleventh pass.)"""
     truth, inputs = setup["runs"]["flat"]
     xt = SV.truth_states(truth)
     vehicle, prior = setup["vehicle"], setup["prior_old"]
     cfg = V.config_for(inputs, vehicle, prior, keep_covariance=True, footprint=None,
                        gap_cells=0, own_drift=False, map_tilt=False, alpha_rate_share=1.0)
-    out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(), i, vehicle, prior, cfg,
-                                                 truth=t))(inputs, xt)
+    out = jax.jit(lambda i, t: V.vertical_filter(V.NoiseParams(slope=0.1), i, vehicle, prior,
+                                                 cfg, truth=t))(inputs, xt)
     e = np.asarray(out.mean - xt)
     P = np.asarray(out.cov)
     ref = np.einsum("ti,ti->t", e, np.linalg.solve(P, e[..., None])[..., 0])
@@ -490,9 +491,9 @@ def test_footprint_is_its_own_small_term_not_the_pseudo_sigma(setup):
     (The crossings of that time: ``gap_cells=0, own_drift=False``, issue 15's seventh pass;
     the prior of that time: ``ground_follows_patch=False``, the ninth; its front-wheel bias
     coefficient and wheel-line rate error: ``map_tilt=False, alpha_rate_share=1.0``, the
-    tenth.)"""
+    tenth; its slope walk ``NoiseParams(slope=0.1)``, the eleventh.)"""
     assert V.FilterConfig().footprint == 4e-5
-    params = V.NoiseParams()
+    params = V.NoiseParams(slope=0.1)
     u = M.StepInput(dt=0.05, dx=0.025, dz_front=0.0, alpha_rate=0.0)
     moved = jnp.full(2, 0.025)
     std_new = M.process_noise_std(params, u, moved, 0.0, 0.0, jnp.array([1e-4, 4e-4]))

@@ -155,3 +155,19 @@ def test_prior_ground_follows_the_start_patch_as_a_tilted_world_does():
     np.testing.assert_allclose(np.diag(cov)[h], np.diag(old)[h], rtol=1e-12)
     assert np.count_nonzero(old - np.diag(np.diag(old))) == 4   # (theta_r, theta_s), (omega_r, omega_s)
     assert np.all(np.linalg.eigvalsh(cov) > 0)
+
+
+def test_default_slope_walk_is_the_corridors_slope_change_per_metre():
+    """Issue 15, eleventh pass: ``NoiseParams.slope`` is the corridor's slope variogram per
+    metre, ``E[(s(x + D) - s(x))^2] / D`` at D = 1 m (beyond the kinks' 0.3 m blend), from the
+    terrain the simulator ray-casts; and, in closed form, the profile's squared slope changes
+    (two of 2 deg, two of 5 deg) over the 38 m path. The walk before (0.1) was 25x that
+    variance."""
+    from jaxsam.simulation.terrain import height_gradient
+    xs = np.arange(0.0, 36.0, 0.01)
+    s = np.asarray(height_gradient(T.corridor(), jnp.stack([xs, 0.0 * xs], -1))[..., 0])
+    q_1m = np.sqrt(np.mean((s[100:] - s[:-100]) ** 2) / 1.0)
+    steps = np.tan(np.deg2rad([2.0, 2.0, 5.0, 5.0]))
+    q_closed = np.sqrt(np.sum(steps ** 2) / 38.0)
+    assert q_1m == pytest.approx(q_closed, rel=0.05)
+    assert V.NoiseParams().slope == pytest.approx(q_1m, rel=0.1)

@@ -16,10 +16,10 @@ import sys
 import numpy as np
 
 
-def filtered(N, tilt_prior, cfgkw, priorkw=None):
+def filtered(N, tilt_prior, cfgkw, priorkw=None, params=None):
     """The CLI's corridor drives (``--start-tilt prior`` if ``tilt_prior``) and the filter's
-    output on them with ``FilterConfig(keep_covariance=True, **cfgkw)``: ``(est, truth, xt,
-    drive, tilt sigma)``."""
+    output on them with ``FilterConfig(keep_covariance=True, **cfgkw)`` and ``params``
+    (default ``NoiseParams()``): ``(est, truth, xt, drive, tilt sigma)``."""
     import jax
     import jaxsam  # noqa: F401
     from jaxsam import vertical as V
@@ -46,7 +46,7 @@ def filtered(N, tilt_prior, cfgkw, priorkw=None):
                        keep_covariance=True, **cfgkw)
     xt = jax.vmap(SV.truth_states)(truth)
     priors = jax.vmap(lambda z: prior._replace(z_front=z))(z0)
-    params = V.NoiseParams()
+    params = V.NoiseParams() if params is None else params
     est = jax.jit(jax.vmap(lambda i, tr, pr: V.vertical_filter(params, i, vehicle, pr, cfg, truth=tr)))(
         inputs, xt, priors)
     return est, truth, xt, drive, sig

@@ -298,8 +298,9 @@ class FilterConfig(eqx.Module):
             the same size would take it, while one step's rate error is smaller. With all of
             it on the rate (1.0, before issue 15's tenth pass) ``omega_s`` was
             underconfident, NEES 0.40 on the corridor (200 runs, start from the prior), with
-            ``theta_s`` at 1.07; 0.6, a calibration on that corridor, gives 0.95 and 1.00
-            (0.5: 1.30 / 0.98; 0.3: 3.06 / 0.95), pitch and ground unchanged.
+            ``theta_s`` at 1.07. 0.45 is a calibration on that corridor with the slope walk
+            ``NoiseParams.slope`` of 0.02: omega_s / theta_s NEES 0.99 / 1.08 (0.4: 1.18 / 1.08;
+            0.5: 0.84 / 1.09; 0.6, the tenth pass's value for the walk of 0.1, 0.63 / 1.10).
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -326,7 +327,7 @@ class FilterConfig(eqx.Module):
     gap_cells: int = eqx.field(default=40, static=True)
     own_drift: bool = eqx.field(default=True, static=True)
     map_tilt: bool = eqx.field(default=True, static=True)
-    alpha_rate_share: float = eqx.field(default=0.6, static=True)
+    alpha_rate_share: float = eqx.field(default=0.45, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):

@@ -181,7 +181,13 @@ class NoiseParams(NamedTuple):
             correlations the grid does not store.
         body: white angular-acceleration noise on the body (rad/s^2/sqrt(Hz)).
         alpha_rate: error of the wheel-line rate predicted from the grid (rad/s).
-        slope: ground-slope random walk (1/sqrt(m)) along the ground.
+        slope: ground-slope random walk (1/sqrt(m)) along the ground. 0.02 is the slope
+            change per metre of the corridor (paper Fig. 14-17): its variogram
+            ``E[(s(x + D) - s(x))^2] / D`` is 0.018^2-0.021^2 at lags ``D`` of 0.3-1 m (beyond its
+            kinks' 0.3 m blend: two 2 deg and two 5 deg changes over 38 m); the curb's is
+            0.014^2-0.019^2. Before issue 15's eleventh pass it was 0.1, set for the kinks
+            alone: 25x the variance the corridor has, and the slopes' NEES was 0.5-0.6. Rough
+            ground matches it to its field instead (:func:`roughness_noise`).
         height: ground-height random walk beyond the line model (m/sqrt(m)).
         bias: IMU-bias random walk (rad/sqrt(s)).
     """
@@ -195,7 +201,7 @@ class NoiseParams(NamedTuple):
     grid: float | Array = 0.002
     body: float | Array = 0.1
     alpha_rate: float | Array = 0.03
-    slope: float | Array = 0.1
+    slope: float | Array = 0.02
     height: float | Array = 0.002
     bias: float | Array = 0.01 * DEG
 

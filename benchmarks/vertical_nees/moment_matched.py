@@ -2,10 +2,12 @@
 
     PYTHONPATH=$PWD python benchmarks/vertical_nees/moment_matched.py RUNS OUT.json
     python benchmarks/vertical_nees/moment_matched.py --plot OUT.json corridor_moment_matched.png
+    PYTHONPATH=$PWD python benchmarks/vertical_nees/moment_matched.py RUNS OUT.json \
+        "(dict(slope=0.03), dict(alpha_rate_share=0.6))" ...   # other configurations, prior start
 
 The drives are those of ``jaxsam vertical --scenario corridor --runs RUNS [--start-tilt
 prior]`` (``start_prior.filtered``). Cases: the tenth pass's filter (slope walk 0.1/sqrt(m),
-rate share 0.6) and the library's (0.02, 0.45), each from the level start and from the start
+rate share 0.6) and the library's (0.02, 0.5), each from the level start and from the start
 drawn from the prior. For each it records ANEES/n per step with its 95% band, the means on
 level ground and near the kinks, each state's NEES, the NEES along the eigen-directions of the
 correlation matrix (``start_prior_eig.py``), the lost runs and the pitch RMSE; and, for the
@@ -19,6 +21,8 @@ import numpy as np
 KNOTS = np.cumsum([6.0, 4.0, 6.0, 3.0])  # corridor_profile's kinks (m), blend 0.3 m
 LAGS = [0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 4.0]
 CASES = [("tenth", True), ("tenth", False), ("library", True), ("library", False)]
+#: case name -> (NoiseParams overrides, FilterConfig overrides)
+CONFIGS = {"tenth": (dict(slope=0.1), dict(alpha_rate_share=0.6)), "library": ({}, {})}
 
 
 def variogram():
@@ -45,9 +49,8 @@ def run(N, case, tilt_prior):
     from jaxsam import vertical as V
     from jaxsam.montecarlo.chi2 import chi2_quantile
     from jaxsam.vertical import _model as M
-    cfgkw, params = {}, None
-    if case == "tenth":
-        cfgkw, params = dict(alpha_rate_share=0.6), V.NoiseParams(slope=0.1)
+    pk, cfgkw = CONFIGS[case]
+    params = V.NoiseParams(**pk)
     est, truth, xt, drive, _ = filtered(N, tilt_prior, cfgkw, params=params)
     e, var = np.asarray(est.mean - xt), np.asarray(est.var)
     nees, dof = np.asarray(est.nees), np.asarray(est.nees_dof)
@@ -108,7 +111,7 @@ def plot(src, png):
         t = np.asarray(r0["t"])
         for case, c in (("tenth", "C7"), ("library", "C3")):
             r = res[(case, start)]
-            lab = "tenth pass (0.1, share 0.6)" if case == "tenth" else "library (0.02, share 0.45)"
+            lab = "tenth pass (0.1, share 0.6)" if case == "tenth" else "library (0.02, share 0.5)"
             a.plot(t, r["anees_t"], color=c, lw=0.8,
                    label=f"{lab}: time mean {r['anees']:.3f}, lost {r['lost']:.3f}, "
                          f"steps in band {r['inside']:.2f}")
@@ -144,11 +147,15 @@ if __name__ == "__main__":
     else:
         N, out = int(sys.argv[1]), sys.argv[2]
         cases = []
+        if len(sys.argv) > 3:   # extra named configurations, prior start only
+            for j, spec in enumerate(sys.argv[3:]):
+                CONFIGS[f"extra{j}"] = eval(spec)
+            CASES = [(f"extra{j}", True) for j in range(len(sys.argv) - 3)]
         for case, prior in CASES:
             r = run(N, case, prior)
             print(json.dumps({k: r[k] for k in ("case", "start", "anees", "anees_level", "anees_kink",
                                                 "inside", "anees_max", "lost", "lost_runs",
-                                                "pitch_rmse_deg")}),
+                                                "pitch_rmse_deg")}), CONFIGS[case],
                   "directions", [round(v, 2) for v in r["nees_by_direction"]], flush=True)
             cases.append(r)
         json.dump(dict(variogram=variogram(), cases=cases), open(out, "w"))

@@ -298,9 +298,12 @@ class FilterConfig(eqx.Module):
             the same size would take it, while one step's rate error is smaller. With all of
             it on the rate (1.0, before issue 15's tenth pass) ``omega_s`` was
             underconfident, NEES 0.40 on the corridor (200 runs, start from the prior), with
-            ``theta_s`` at 1.07. 0.45 is a calibration on that corridor with the slope walk
-            ``NoiseParams.slope`` of 0.02: omega_s / theta_s NEES 0.99 / 1.08 (0.4: 1.18 / 1.08;
-            0.5: 0.84 / 1.09; 0.6, the tenth pass's value for the walk of 0.1, 0.63 / 1.10).
+            ``theta_s`` at 1.07. 0.5 is a calibration on that corridor with the slope walk
+            ``NoiseParams.slope`` of 0.02: omega_s / theta_s NEES 0.84 / 1.09 (0.4: 1.18 / 1.08;
+            0.45: 0.99 / 1.08; 0.6, the tenth pass's value for the walk of 0.1, 0.63 / 1.10).
+            0.45 would fit better, but there the fit of ``jaxsam tune`` stalls at a jump of
+            the innovation NLL (a grid row reading its next cell one step earlier or later)
+            with the gyro sigma at 0.77 of the truth; at 0.5 it converges (1.08).
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
@@ -327,7 +330,7 @@ class FilterConfig(eqx.Module):
     gap_cells: int = eqx.field(default=40, static=True)
     own_drift: bool = eqx.field(default=True, static=True)
     map_tilt: bool = eqx.field(default=True, static=True)
-    alpha_rate_share: float = eqx.field(default=0.45, static=True)
+    alpha_rate_share: float = eqx.field(default=0.5, static=True)
 
     def __check_init__(self):
         if not (self.grid_resolution > 0 and self.n_cells >= 2):

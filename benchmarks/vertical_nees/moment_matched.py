@@ -46,6 +46,7 @@ def variogram():
 def run(N, case, tilt_prior):
     sys.path.insert(0, "benchmarks/vertical_nees")
     from start_prior import filtered
+    from start_prior_eig import eig_split
     from jaxsam import vertical as V
     from jaxsam.montecarlo.chi2 import chi2_quantile
     from jaxsam.vertical import _model as M
@@ -62,16 +63,8 @@ def run(N, case, tilt_prior):
     kink = np.any([np.abs(x[:, None] - KNOTS[None, :]).min(1) < 0.25 for x in xs], axis=0)
     level = np.r_[80:180, 880:a.shape[0]]
     lt = V.lost_track(e[..., 0], np.sqrt(var[..., 0]), drive.dt)
-    C = np.asarray(est.cov)
-    dirs, load = [], []
-    for k in range(100, e.shape[1], 10):
-        dsd = np.sqrt(np.einsum("rii->ri", C[:, k]))
-        w, U = np.linalg.eigh(C[:, k] / dsd[:, :, None] / dsd[:, None, :])
-        z = np.einsum("rji,rj->ri", U, e[:, k] / dsd)
-        dirs.append(z ** 2 / w)
-        load.append(np.abs(U).mean(0))
+    dirs, L = eig_split(e, np.asarray(est.cov))
     names = V.state_names(2)
-    L = np.mean(load, axis=0)
     tot = float(nees.sum() / dof.sum())
     return dict(
         case=case, start="prior" if tilt_prior else "level", runs=N,
@@ -81,7 +74,7 @@ def run(N, case, tilt_prior):
         lost=float(np.mean(np.asarray(lt.lost))), lost_runs=np.flatnonzero(np.asarray(lt.lost)).tolist(),
         pitch_rmse_deg=float(np.sqrt(np.mean(e[..., 0] ** 2)) / M.DEG),
         nees_by_state=dict(zip(names, np.nanmean((e ** 2 / var).reshape(-1, e.shape[-1]), 0).tolist())),
-        nees_by_direction=np.mean(dirs, axis=(0, 1)).tolist(),
+        nees_by_direction=dirs.tolist(),
         direction_loads=[", ".join(f"{names[i]} {L[i, j]:.2f}" for i in np.argsort(-L[:, j])[:3])
                          for j in range(L.shape[1])],
         t=np.asarray(truth.t)[0].tolist(), anees_t=a.tolist(), lo_t=lo.tolist(), hi_t=hi.tolist(),

@@ -13,14 +13,10 @@ import sys
 import numpy as np
 
 
-def main(N, cfgkw):
-    sys.path.insert(0, "benchmarks/vertical_nees")
-    from start_prior import filtered
-    from jaxsam import vertical as V
-    est, _, xt, _, _ = filtered(N, True, cfgkw)
-    e, C = np.asarray(est.mean - xt), np.asarray(est.cov)
-    names = V.state_names(2)
-    n = e.shape[-1]
+def eig_split(e, C):
+    """``(R, T, n)`` errors and ``(R, T, n, n)`` covariances -> the mean NEES along each
+    eigen-direction of the correlation matrix (every 10th step from step 100, smallest
+    eigenvalue first) and the mean absolute loads ``(n, n)`` (state, direction)."""
     out, load = [], []
     for k in range(100, e.shape[1], 10):
         dsd = np.sqrt(np.einsum("rii->ri", C[:, k]))
@@ -28,7 +24,17 @@ def main(N, cfgkw):
         z = np.einsum("rji,rj->ri", U, e[:, k] / dsd)
         out.append(z ** 2 / w)
         load.append(np.abs(U).mean(0))
-    m, L = np.mean(out, axis=(0, 1)), np.mean(load, axis=0)
+    return np.mean(out, axis=(0, 1)), np.mean(load, axis=0)
+
+
+def main(N, cfgkw):
+    sys.path.insert(0, "benchmarks/vertical_nees")
+    from start_prior import filtered
+    from jaxsam import vertical as V
+    est, _, xt, _, _ = filtered(N, True, cfgkw)
+    m, L = eig_split(np.asarray(est.mean - xt), np.asarray(est.cov))
+    names = V.state_names(2)
+    n = m.shape[0]
     print(f"config {cfgkw}: ANEES/n over these steps {m.mean():.3f}")
     for j in range(n):
         top = np.argsort(-L[:, j])[:3]

@@ -302,8 +302,9 @@ class FilterConfig(eqx.Module):
             ``NoiseParams.slope`` of 0.02: omega_s / theta_s NEES 0.84 / 1.09 (0.4: 1.18 / 1.08;
             0.45: 0.99 / 1.08; 0.6, the tenth pass's value for the walk of 0.1, 0.63 / 1.10).
             0.45 would fit better, but there the fit of ``jaxsam tune`` stalls at a jump of
-            the innovation NLL (a grid row reading its next cell one step earlier or later)
-            with the gyro sigma at 0.77 of the truth; at 0.5 it converges (1.08).
+            the innovation NLL (laser 0's grid row reads a cell or not by who wrote it, and
+            its hit straddles a cell boundary) with the gyro sigma at 0.77 of the truth; at
+            0.5 it converges (1.08).
     """
 
     grid_origin: float = eqx.field(default=-2.0, static=True)
